@@ -1,0 +1,120 @@
+"""Host-side plumbing shared by every launch function: device choice, array intake, shape checks.
+
+Launch functions accept ``wp.array``s, torch tensors (taken zero-copy with ``wp.from_torch``) or
+numpy arrays (copied to the device). Torch is never imported here: a tensor is recognised by its
+type's module, so the kernels stay importable without torch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+import warp as wp
+
+from anymatch_warp.errors import InvalidValueError, ShapeError
+
+# Scalar dtype of each Warp vector/matrix dtype the kernels use, and its trailing numpy shape.
+_TRAILING_SHAPE = {wp.vec2: (2,), wp.vec3: (3,), wp.mat33: (3, 3), wp.mat44: (4, 4)}
+_NUMPY_DTYPE = {
+    wp.float32: np.float32,
+    wp.float64: np.float64,
+    wp.int32: np.int32,
+    wp.uint8: np.uint8,
+    wp.uint32: np.uint32,
+    wp.uint64: np.uint64,
+    wp.bool: np.bool_,
+}
+
+
+def resolve_device(device: Any = "auto") -> wp.context.Device:
+    """``"auto"`` → ``cuda:0`` when Warp sees a GPU, else ``cpu``; anything else as Warp reads it."""
+    wp.init()
+    if device is None or device == "auto":
+        return wp.get_device("cuda:0" if wp.get_cuda_device_count() > 0 else "cpu")
+    try:
+        return wp.get_device(device)
+    except Exception as exc:  # Warp raises a bare RuntimeError for unknown aliases
+        raise InvalidValueError("device", f"unknown device {device!r} ({exc})") from None
+
+
+def _is_torch(x: Any) -> bool:
+    return type(x).__module__.split(".")[0] == "torch"
+
+
+def to_warp(x: Any, name: str, dtype: Any, device: wp.context.Device) -> wp.array:
+    """Take ``x`` as a ``wp.array`` of ``dtype`` on ``device``.
+
+    ``wp.array`` inputs must already have ``dtype`` (no silent conversion of a user's buffer) and
+    are copied only if they live on another device; torch tensors are viewed zero-copy when dtype
+    and device match; numpy-like inputs are converted and copied.
+    """
+    trailing = _TRAILING_SHAPE.get(dtype, ())
+    scalar = _NUMPY_DTYPE.get(getattr(dtype, "_wp_scalar_type_", dtype), np.float32)
+    if isinstance(x, wp.array):
+        if x.dtype != dtype:
+            raise ShapeError(name, f"dtype {wp.types.type_repr(dtype)}", f"dtype {wp.types.type_repr(x.dtype)}")
+        return x if x.device == device else x.to(device)
+    if _is_torch(x):
+        import torch  # present, since x is a tensor
+
+        want = getattr(torch, np.dtype(scalar).name) if scalar is not np.bool_ else torch.bool
+        t = x.detach()
+        if t.dtype != want:
+            t = t.to(want)
+        if trailing and tuple(t.shape[-len(trailing):]) != trailing:
+            raise ShapeError(name, f"trailing dimensions {trailing}", tuple(t.shape))
+        t = t.to(wp.device_to_torch(device)).contiguous()
+        return wp.from_torch(t, dtype=dtype)
+    a = np.ascontiguousarray(np.asarray(x), dtype=scalar)
+    if trailing and tuple(a.shape[-len(trailing):]) != trailing:
+        raise ShapeError(name, f"trailing dimensions {trailing}", a.shape)
+    return wp.array(a, dtype=dtype, device=device)
+
+
+def check_shape(name: str, arr: wp.array, dims: tuple, sizes: dict[str, int]) -> None:
+    """Check ``arr.shape`` against ``dims`` (ints or symbolic names), binding names in ``sizes``.
+
+    A name seen before must have the same size again, so ``("B", "H", "W")`` for one argument and
+    ``("B", 3, 3)`` for another checks that both have the same B.
+    """
+    shape = tuple(arr.shape)
+    spec = "(" + ", ".join(str(d) for d in dims) + ")"
+    if len(shape) != len(dims):
+        raise ShapeError(name, f"shape {spec}", shape)
+    for d, n in zip(dims, shape):
+        if isinstance(d, int):
+            if n != d:
+                raise ShapeError(name, f"shape {spec}", shape)
+        elif sizes.setdefault(d, n) != n:
+            bound = {k: v for k, v in sizes.items() if k in dims}
+            raise ShapeError(name, f"shape {spec} with {d}={sizes[d]} as in the other arguments {bound}", shape)
+
+
+def output(
+    out: wp.array | None, name: str, shape: tuple[int, ...], dtype: Any, device: wp.context.Device
+) -> wp.array:
+    """Return ``out`` after checking it, or allocate a new uninitialised array."""
+    if out is None:
+        return wp.empty(shape, dtype=dtype, device=device)
+    if not isinstance(out, wp.array):
+        raise ShapeError(name, "a wp.array", type(out).__name__)
+    if tuple(out.shape) != tuple(shape) or out.dtype != dtype or out.device != device:
+        raise ShapeError(
+            name,
+            f"shape {tuple(shape)} dtype {wp.types.type_repr(dtype)} on {device}",
+            f"shape {tuple(out.shape)} dtype {wp.types.type_repr(out.dtype)} on {out.device}",
+        )
+    return out
+
+
+def same_device(arrays: Mapping[str, Any], device: Any) -> wp.context.Device:
+    """The device a launch runs on: ``device`` if given, else that of the first ``wp.array``/tensor."""
+    if device is not None and device != "auto":
+        return resolve_device(device)
+    for a in arrays.values():
+        if isinstance(a, wp.array):
+            return a.device
+        if _is_torch(a):
+            return wp.device_from_torch(a.device)
+    return resolve_device("auto")
