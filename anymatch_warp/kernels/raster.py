@@ -1,0 +1,472 @@
+"""Rasterisation of the implicit grid mesh, and per-pixel resolve of the nearest surface.
+
+The mesh is the pixel grid of view 0: each 2×2 cell of pixel centres (rows i, i+1; columns j, j+1)
+holds two triangles, so it needs no face array. Triangle ``tri = 2·(i·(W−1) + j) + k`` has corners
+
+    k = 0: (i, j), (i, j+1), (i+1, j)        k = 1: (i, j+1), (i+1, j+1), (i+1, j)
+
+(row, column), i.e. the cell is split along its top-right → bottom-left diagonal.
+
+Coverage is decided exactly: vertices are snapped to a 1/256-pixel fixed-point grid (as hardware
+rasterisers do) and the edge functions are evaluated in 64-bit integers with a top-left fill rule
+derived from a symbolic perturbation of the sample point, so every sample point of a watertight
+region is claimed by exactly one triangle: no cracks, no double hits, on CPU and CUDA alike.
+Depth, barycentrics and every interpolated value use the unsnapped float coordinates, so the
+ground truth stays exact: the surface point a pixel reports projects onto that pixel's centre.
+
+The nearest surface wins by a 64-bit ``atomic_min`` on ``(float bits of z ≪ 32) | tri``: positive
+floats order like their bits, and the triangle id breaks ties, so the result is deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from anymatch_warp.errors import InvalidValueError, ShapeError
+from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
+
+wp.set_module_options({"enable_backward": False})
+
+SUBPIXEL_SCALE = 256.0  # 8 sub-pixel bits for coverage
+GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
+EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
+_EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+_TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
+_SHIFT = wp.constant(wp.uint64(32))
+
+
+@wp.func_native("union { float f; wp::uint32 u; } c; c.f = x; return c.u;")
+def float_bits(x: wp.float32) -> wp.uint32:
+    """The IEEE-754 bits of a float32 (monotonic in x for x ≥ 0)."""
+    ...
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+@wp.func
+def grid_triangle_corners(i: int, j: int, k: int, width: int) -> wp.vec3i:
+    """Flat vertex indices (row·width + column) of triangle k of cell (i, j), in the module's order."""
+    if k == 0:
+        return wp.vec3i(i * width + j, i * width + j + 1, (i + 1) * width + j)
+    return wp.vec3i(i * width + j + 1, (i + 1) * width + j + 1, (i + 1) * width + j)
+
+
+@wp.func
+def edge_function(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, px: wp.int64, py: wp.int64) -> wp.int64:
+    """Twice the signed area of (a, b, p): > 0 when p is on the left of a→b (y down, x right)."""
+    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+
+
+@wp.func
+def edge_includes(w: wp.int64, dx: wp.int64, dy: wp.int64, boundary: bool) -> bool:
+    """Fill rule for a positively oriented triangle: inside when w > 0. A sample exactly on an
+    edge (w = 0) counts on a boundary edge of the mesh (nothing on the other side to claim it);
+    on an interior edge it counts when it would be inside after the symbolic shift (−ε², ε), i.e.
+    when the edge direction (dx, dy) has dx > 0, or dx = 0 and dy > 0: the triangle on the other
+    side sees the opposite direction and the opposite answer, so the edge is drawn exactly once."""
+    if w != wp.int64(0):
+        return w > wp.int64(0)
+    if boundary:
+        return True
+    return dx > wp.int64(0) or (dx == wp.int64(0) and dy > wp.int64(0))
+
+
+@wp.func
+def is_boundary_cell(cell_keep: wp.array3d(dtype=wp.uint8), view: int, i: int, j: int) -> bool:
+    """Whether the cell across an edge is missing (outside the grid or culled)."""
+    if i < 0 or j < 0 or i >= cell_keep.shape[1] or j >= cell_keep.shape[2]:
+        return True
+    return cell_keep[view, i, j] == wp.uint8(0)
+
+
+@wp.func
+def screen_barycentrics(a: wp.vec3, b: wp.vec3, c: wp.vec3, px: float, py: float) -> wp.vec3:
+    """Screen-space barycentrics of (px, py) in the triangle with screen corners a, b, c (x, y used).
+    Computed relative to corner a, to keep float32 differences small. Zero area gives non-finite."""
+    e1x = b[0] - a[0]
+    e1y = b[1] - a[1]
+    e2x = c[0] - a[0]
+    e2y = c[1] - a[1]
+    dx = px - a[0]
+    dy = py - a[1]
+    inv = 1.0 / (e1x * e2y - e1y * e2x)
+    lb = (dx * e2y - dy * e2x) * inv
+    lc = (e1x * dy - e1y * dx) * inv
+    return wp.vec3(1.0 - lb - lc, lb, lc)
+
+
+@wp.func
+def perspective_weights(bary: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
+    """bary_i / z_i: perspective-correct (3D) barycentrics up to their sum, which is 1 / depth."""
+    return wp.vec3(bary[0] / a[2], bary[1] / b[2], bary[2] / c[2])
+
+
+@wp.func
+def snap(v: float) -> wp.int64:
+    return wp.int64(wp.round(v * SUBPIXEL_SCALE))
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+
+
+@wp.kernel
+def rasterize_grid_kernel(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    view, i, j, k = wp.tid()
+    if cell_keep[view, i, j] == wp.uint8(0):
+        return
+    width = screen.shape[2]
+    corners = grid_triangle_corners(i, j, k, width)
+    a = screen[view, corners[0] // width, corners[0] % width]
+    b = screen[view, corners[1] // width, corners[1] % width]
+    c = screen[view, corners[2] // width, corners[2] % width]
+    if a[2] < near or b[2] < near or c[2] < near:
+        return  # behind (or on) the near plane: the whole triangle is rejected, not clipped
+    lim = GUARD_PX
+    if not (wp.abs(a[0]) < lim and wp.abs(a[1]) < lim and wp.abs(b[0]) < lim and wp.abs(b[1]) < lim and wp.abs(c[0]) < lim and wp.abs(c[1]) < lim):
+        return
+    ax = snap(a[0])
+    ay = snap(a[1])
+    bx = snap(b[0])
+    by = snap(b[1])
+    cx = snap(c[0])
+    cy = snap(c[1])
+    area = edge_function(ax, ay, bx, by, cx, cy)
+    if area == wp.int64(0):
+        return
+    # a negatively oriented (mirrored) triangle is tested with every edge function and direction negated
+    sign = wp.int64(1)
+    if area < wp.int64(0):
+        sign = wp.int64(-1)
+    # which of the edges a→b, b→c, c→a lie on the mesh boundary (the diagonal c→a / b→c never does)
+    if k == 0:  # a→b top, b→c diagonal, c→a left
+        boundary_ab = is_boundary_cell(cell_keep, view, i - 1, j)
+        boundary_bc = False
+        boundary_ca = is_boundary_cell(cell_keep, view, i, j - 1)
+    else:  # a→b right, b→c bottom, c→a diagonal
+        boundary_ab = is_boundary_cell(cell_keep, view, i, j + 1)
+        boundary_bc = is_boundary_cell(cell_keep, view, i + 1, j)
+        boundary_ca = False
+    height1 = out_keys.shape[1]
+    width1 = out_keys.shape[2]
+    scale = wp.float64(SUBPIXEL_SCALE)
+    x0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(ax, bx), cx)) / scale)))
+    x1 = wp.min(width1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(ax, bx), cx)) / scale)))
+    y0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(ay, by), cy)) / scale)))
+    y1 = wp.min(height1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(ay, by), cy)) / scale)))
+    tri = wp.uint64((i * (width - 1) + j) * 2 + k)
+    step = wp.int64(SUBPIXEL_SCALE)
+    for py in range(y0, y1 + 1):
+        sy = wp.int64(py) * step
+        for px in range(x0, x1 + 1):
+            sx = wp.int64(px) * step
+            if (
+                edge_includes(sign * edge_function(ax, ay, bx, by, sx, sy), sign * (bx - ax), sign * (by - ay), boundary_ab)
+                and edge_includes(sign * edge_function(bx, by, cx, cy, sx, sy), sign * (cx - bx), sign * (cy - by), boundary_bc)
+                and edge_includes(sign * edge_function(cx, cy, ax, ay, sx, sy), sign * (ax - cx), sign * (ay - cy), boundary_ca)
+            ):
+                w = perspective_weights(screen_barycentrics(a, b, c, float(px), float(py)), a, b, c)
+                z = 1.0 / (w[0] + w[1] + w[2])
+                if z > 0.0 and z < 3.0e38:
+                    key = (wp.uint64(float_bits(z)) << _SHIFT) | tri
+                    wp.atomic_min(out_keys, view, py, px, key)
+                    if count_hits != 0:
+                        wp.atomic_add(out_hits, view, py, px, 1)
+
+
+@wp.func
+def decode_triangle(key: wp.uint64, width: int) -> wp.vec3i:
+    tri = int(key & _TRI_MASK)
+    cell = tri // 2
+    return grid_triangle_corners(cell // (width - 1), cell % (width - 1), tri % 2, width)
+
+
+@wp.kernel
+def resolve_pixels_kernel(
+    keys: wp.array3d(dtype=wp.uint64),
+    screen: wp.array3d(dtype=wp.vec3),
+    depth0: wp.array3d(dtype=float),
+    attributes: wp.array4d(dtype=float),
+    attributes_shared: int,
+    n_channels: int,
+    out_valid: wp.array3d(dtype=wp.uint8),
+    out_depth: wp.array3d(dtype=float),
+    out_corr: wp.array3d(dtype=wp.vec2),
+    out_attributes: wp.array4d(dtype=float),
+):
+    view, y, x = wp.tid()
+    key = keys[view, y, x]
+    if key == _EMPTY:
+        out_valid[view, y, x] = wp.uint8(0)
+        out_depth[view, y, x] = 0.0
+        out_corr[view, y, x] = wp.vec2(wp.nan, wp.nan)
+        for ch in range(n_channels):
+            out_attributes[view, y, x, ch] = 0.0
+        return
+    width = screen.shape[2]
+    corners = decode_triangle(key, width)
+    ra = corners[0] // width
+    ca = corners[0] % width
+    rb = corners[1] // width
+    cb = corners[1] % width
+    rc = corners[2] // width
+    cc = corners[2] % width
+    a = screen[view, ra, ca]
+    b = screen[view, rb, cb]
+    c = screen[view, rc, cc]
+    w = perspective_weights(screen_barycentrics(a, b, c, float(x), float(y)), a, b, c)
+    # Source-image-plane barycentrics: the surface point projects into view 0 at Σ μ_i q_i with
+    # μ_i ∝ w_i · z0_i, so attributes are interpolated linearly in the source image, where they live.
+    ma = w[0] * depth0[view, ra, ca]
+    mb = w[1] * depth0[view, rb, cb]
+    mc = w[2] * depth0[view, rc, cc]
+    inv_m = 1.0 / (ma + mb + mc)
+    ma = ma * inv_m
+    mb = mb * inv_m
+    mc = mc * inv_m
+    out_valid[view, y, x] = wp.uint8(1)
+    out_depth[view, y, x] = 1.0 / (w[0] + w[1] + w[2])
+    out_corr[view, y, x] = wp.vec2(
+        float(ca) + mb * float(cb - ca) + mc * float(cc - ca), float(ra) + mb * float(rb - ra) + mc * float(rc - ra)
+    )
+    src = view * (1 - attributes_shared)
+    for ch in range(n_channels):
+        out_attributes[view, y, x, ch] = ma * attributes[src, ra, ca, ch] + mb * attributes[src, rb, cb, ch] + mc * attributes[src, rc, cc, ch]
+
+
+@wp.kernel
+def resolve_source_visibility_kernel(
+    keys: wp.array3d(dtype=wp.uint64),
+    screen: wp.array3d(dtype=wp.vec3),
+    depth0: wp.array3d(dtype=float),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    rtol: float,
+    out_corr: wp.array3d(dtype=wp.vec2),
+    out_visible: wp.array3d(dtype=wp.uint8),
+):
+    view, y, x = wp.tid()
+    s = screen[view, y, x]
+    out_visible[view, y, x] = wp.uint8(0)
+    if depth0[view, y, x] <= 0.0 or s[2] < near:
+        out_corr[view, y, x] = wp.vec2(wp.nan, wp.nan)
+        return
+    out_corr[view, y, x] = wp.vec2(s[0], s[1])
+    height = screen.shape[1]
+    width = screen.shape[2]
+    # the vertex is on the drawn surface only if one of its (up to four) cells is drawn
+    drawn = int(0)
+    for i in range(wp.max(y - 1, 0), wp.min(y, height - 2) + 1):
+        for j in range(wp.max(x - 1, 0), wp.min(x, width - 2) + 1):
+            drawn = drawn + int(cell_keep[view, i, j])
+    height1 = keys.shape[1]
+    width1 = keys.shape[2]
+    if not (drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5):
+        return
+    key = keys[view, int(wp.round(s[1])), int(wp.round(s[0]))]
+    if key == _EMPTY:
+        return
+    corners = decode_triangle(key, width)
+    a = screen[view, corners[0] // width, corners[0] % width]
+    b = screen[view, corners[1] // width, corners[1] % width]
+    c = screen[view, corners[2] // width, corners[2] % width]
+    # depth of the winning surface at the vertex's exact position, against the vertex's own depth
+    w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
+    z_surface = 1.0 / (w[0] + w[1] + w[2])
+    if wp.abs(z_surface - s[2]) <= rtol * s[2]:
+        out_visible[view, y, x] = wp.uint8(1)
+
+
+# --------------------------------------------------------------------------------------------
+# Launch functions
+
+
+def _screen_and_mask(screen: Any, cell_keep: Any, device, sizes: dict) -> tuple[wp.array, wp.array]:
+    s = to_warp(screen, "screen", wp.vec3, device)
+    check_shape("screen", s, ("B", "H", "W"), sizes)
+    m = to_warp(cell_keep, "cell_keep", wp.uint8, device)
+    check_shape("cell_keep", m, ("B", sizes["H"] - 1, sizes["W"] - 1), sizes)
+    return s, m
+
+
+def rasterize_grid(
+    screen: Any,
+    cell_keep: Any,
+    *,
+    size1: tuple[int, int],
+    near: float = 1e-3,
+    device: Any = None,
+    out: wp.array | None = None,
+    out_hits: wp.array | None = None,
+) -> wp.array:
+    """Rasterise the grid mesh into view 1: one thread per (view, triangle), nearest surface wins.
+
+    Args:
+        screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
+        cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
+        size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
+        near: triangles with any corner at z < near are rejected.
+
+    Returns:
+        (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
+        triangle, ``EMPTY_KEY`` (all ones) where no triangle covers the pixel centre. ``out``, if
+        given, is reset to ``EMPTY_KEY`` first. ``out_hits``, if given ((B, H1, W1) int32), is
+        reset and receives the number of triangles covering each pixel centre (a diagnostic of
+        the fill rule: 1 everywhere inside one unoccluded surface).
+    """
+    if not near > 0:
+        raise InvalidValueError("near", f"must be a positive number, got {near!r}")
+    device = same_device({"screen": screen}, device)
+    sizes: dict[str, int] = {}
+    s, m = _screen_and_mask(screen, cell_keep, device, sizes)
+    h1, w1 = (int(v) for v in size1)
+    if h1 < 1 or w1 < 1:
+        raise ShapeError("size1", "(H1, W1) with H1, W1 ≥ 1", size1)
+    if sizes["H"] * sizes["W"] > 2**31 // 2:
+        raise ShapeError("screen", "at most 2^30 pixels per view (triangle ids are 32-bit)", tuple(s.shape))
+    out = output(out, "out", (sizes["B"], h1, w1), wp.uint64, device)
+    out.fill_(EMPTY_KEY)
+    if out_hits is None:
+        hits = wp.empty((1, 1, 1), dtype=wp.int32, device=device)
+    else:
+        hits = output(out_hits, "out_hits", tuple(out.shape), wp.int32, device)
+        hits.zero_()
+    dims = (sizes["B"], sizes["H"] - 1, sizes["W"] - 1, 2)
+    wp.launch(rasterize_grid_kernel, dim=dims, inputs=[s, m, float(near), int(out_hits is not None)], outputs=[out, hits], device=device)
+    return out
+
+
+@dataclass
+class ResolvedPixels:
+    """Per-pixel outputs of ``resolve_pixels`` (``wp.array``s on the launch device).
+
+    valid: (B, H1, W1) uint8, 1 where a triangle covers the pixel, 0 in holes.
+    depth: (B, H1, W1) float32 z-depth in camera 1, 0 in holes.
+    corr: (B, H1, W1) wp.vec2 source pixel (x, y) in view 0 of the surface point seen; NaN in holes.
+    attributes: (B, H1, W1, C) float32 attributes interpolated at that point; 0 in holes.
+    """
+
+    valid: wp.array
+    depth: wp.array
+    corr: wp.array
+    attributes: wp.array
+
+
+def resolve_pixels(
+    keys: Any, screen: Any, depth0: Any, attributes: Any = None, *, device: Any = None, out: ResolvedPixels | None = None
+) -> ResolvedPixels:
+    """For every pixel of view 1, recompute the winning triangle's perspective-correct barycentrics
+    and interpolate depth, source-pixel coordinates and any number of attribute channels.
+
+    Args:
+        keys: (B, H1, W1) uint64 from ``rasterize_grid``.
+        screen: (B, H, W) wp.vec3 (u, v, z) of the mesh vertices in view 1.
+        depth0: (B, H, W) float32 z-depth of the vertices in view 0.
+        attributes: None, or (H, W, C) / (1, H, W, C) / (B, H, W, C) float32 per-vertex attributes
+            (e.g. the source image); one map is shared by all views. They are interpolated linearly
+            in the source image plane (where a source image is piecewise linear), i.e. with the
+            barycentrics of the surface point's projection into view 0.
+
+    Returns:
+        ResolvedPixels.
+    """
+    device = same_device({"keys": keys, "screen": screen}, device)
+    sizes: dict[str, int] = {}
+    k = to_warp(keys, "keys", wp.uint64, device)
+    check_shape("keys", k, ("B", "H1", "W1"), sizes)
+    s = to_warp(screen, "screen", wp.vec3, device)
+    check_shape("screen", s, ("B", "H", "W"), sizes)
+    d0 = to_warp(depth0, "depth0", wp.float32, device)
+    check_shape("depth0", d0, ("B", "H", "W"), sizes)
+    if attributes is None:
+        attr = wp.zeros((1, 1, 1, 1), dtype=wp.float32, device=device)
+        n_channels = 0
+    else:
+        attr = to_warp(attributes, "attributes", wp.float32, device)
+        if attr.ndim == 3:
+            attr = attr.reshape((1, *attr.shape))
+        if attr.ndim != 4 or attr.shape[0] not in (1, sizes["B"]) or tuple(attr.shape[1:3]) != (sizes["H"], sizes["W"]):
+            raise ShapeError("attributes", f"shape (H, W, C) or (1|B, H, W, C) with B={sizes['B']}, H={sizes['H']}, W={sizes['W']}", tuple(attr.shape))
+        n_channels = attr.shape[3]
+    b, h1, w1 = sizes["B"], sizes["H1"], sizes["W1"]
+    if out is None:
+        out = ResolvedPixels(
+            valid=wp.empty((b, h1, w1), dtype=wp.uint8, device=device),
+            depth=wp.empty((b, h1, w1), dtype=wp.float32, device=device),
+            corr=wp.empty((b, h1, w1), dtype=wp.vec2, device=device),
+            attributes=wp.empty((b, h1, w1, n_channels), dtype=wp.float32, device=device),
+        )
+    else:
+        output(out.valid, "out.valid", (b, h1, w1), wp.uint8, device)
+        output(out.depth, "out.depth", (b, h1, w1), wp.float32, device)
+        output(out.corr, "out.corr", (b, h1, w1), wp.vec2, device)
+        output(out.attributes, "out.attributes", (b, h1, w1, n_channels), wp.float32, device)
+    shared = int(attr.shape[0] == 1 and b > 1)
+    wp.launch(
+        resolve_pixels_kernel,
+        dim=(b, h1, w1),
+        inputs=[k, s, d0, attr, shared, n_channels],
+        outputs=[out.valid, out.depth, out.corr, out.attributes],
+        device=device,
+    )
+    return out
+
+
+def resolve_source_visibility(
+    keys: Any,
+    screen: Any,
+    depth0: Any,
+    cell_keep: Any,
+    *,
+    near: float = 1e-3,
+    rtol: float = 1e-2,
+    device: Any = None,
+    out: tuple[wp.array, wp.array] | None = None,
+) -> tuple[wp.array, wp.array]:
+    """Where each pixel of view 0 lands in view 1, and whether it is seen there.
+
+    A view-0 pixel is visible when its vertex belongs to a drawn cell, lands inside view 1, and the
+    surface that wins the nearest view-1 pixel, evaluated at the vertex's exact position, has the
+    vertex's depth within ``rtol`` (relative).
+
+    Args:
+        keys: (B, H1, W1) uint64 from ``rasterize_grid``.
+        screen: (B, H, W) wp.vec3 (u, v, z) of the vertices in view 1.
+        depth0: (B, H, W) float32 z-depth of view 0.
+        cell_keep: (B, H-1, W-1) uint8 drawn cells.
+
+    Returns:
+        corr0to1: (B, H, W) wp.vec2 (u, v) in view 1, NaN where depth0 = 0 or z1 < near (may lie
+        outside view 1); visible0: (B, H, W) uint8, 1 = visible in view 1.
+    """
+    device = same_device({"keys": keys, "screen": screen}, device)
+    sizes: dict[str, int] = {}
+    k = to_warp(keys, "keys", wp.uint64, device)
+    check_shape("keys", k, ("B", "H1", "W1"), sizes)
+    s, m = _screen_and_mask(screen, cell_keep, device, sizes)
+    d0 = to_warp(depth0, "depth0", wp.float32, device)
+    check_shape("depth0", d0, ("B", "H", "W"), sizes)
+    shape = (sizes["B"], sizes["H"], sizes["W"])
+    corr = output(None if out is None else out[0], "out[0]", shape, wp.vec2, device)
+    visible = output(None if out is None else out[1], "out[1]", shape, wp.uint8, device)
+    wp.launch(
+        resolve_source_visibility_kernel,
+        dim=shape,
+        inputs=[k, s, d0, m, float(near), float(rtol)],
+        outputs=[corr, visible],
+        device=device,
+    )
+    return corr, visible

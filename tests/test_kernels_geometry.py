@@ -1,0 +1,153 @@
+"""Geometry and raster kernels against float64 numpy references on random inputs."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import mesh_reference as ref
+from anymatch_warp.errors import InvalidValueError, ShapeError
+from anymatch_warp.kernels import geometry, raster
+
+
+def random_intrinsics(rng, b, h, w):
+    K = np.zeros((b, 3, 3))
+    K[:, 0, 0] = rng.uniform(0.5, 1.5, b) * w
+    K[:, 1, 1] = rng.uniform(0.5, 1.5, b) * w
+    K[:, 0, 2] = rng.uniform(0.3, 0.7, b) * w
+    K[:, 1, 2] = rng.uniform(0.3, 0.7, b) * h
+    K[:, 2, 2] = 1
+    return K
+
+
+def random_poses(rng, b, angle=0.15, trans=0.2):
+    T = np.tile(np.eye(4), (b, 1, 1))
+    for k in range(b):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        a = rng.uniform(-angle, angle)
+        S = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        T[k, :3, :3] = np.eye(3) + np.sin(a) * S + (1 - np.cos(a)) * S @ S
+        T[k, :3, 3] = rng.uniform(-trans, trans, 3)
+    return T
+
+
+def smooth_depth(rng, b, h, w, lo=1.0, hi=2.0):
+    y, x = np.mgrid[:h, :w] / max(h, w)
+    out = []
+    for _ in range(b):
+        c = rng.uniform(-1, 1, 4)
+        d = c[0] * np.sin(3 * x + c[1]) + c[2] * np.cos(2 * y + c[3])
+        out.append(lo + (hi - lo) * (d - d.min()) / (np.ptp(d) + 1e-9))
+    return np.stack(out).astype(np.float32)
+
+
+def test_perturb_depth_matches_reference(device, rng):
+    depth_rel = rng.uniform(0, 1, (3, 17, 23)).astype(np.float32)
+    depth_rel[rng.random(depth_rel.shape) < 0.1] = 0
+    alpha, beta = rng.uniform(0.5, 2, 3).astype(np.float32), rng.uniform(0, 0.3, 3).astype(np.float32)
+    out = geometry.perturb_depth(depth_rel, alpha, beta, eps=1e-6, device=device).numpy()
+    want = ref.perturb(depth_rel, alpha.astype(np.float64), beta.astype(np.float64), 1e-6)
+    np.testing.assert_allclose(out, want, rtol=2e-6)
+    assert np.all((out == 0) == (depth_rel == 0))
+
+
+def test_perturb_depth_shares_one_map(device, rng):
+    depth_rel = rng.uniform(0.01, 1, (9, 11)).astype(np.float32)
+    alpha, beta = np.array([0.5, 2.0], np.float32), np.array([0.0, 0.3], np.float32)
+    out = geometry.perturb_depth(depth_rel, alpha, beta, device=device).numpy()
+    for k in range(2):
+        np.testing.assert_allclose(out[k], ref.perturb(depth_rel[None], alpha[k : k + 1], beta[k : k + 1], 1e-6)[0], rtol=2e-6)
+
+
+def test_unproject_transform_project_match_reference(device, rng):
+    b, h, w = 4, 13, 19
+    depth = rng.uniform(0.2, 5, (b, h, w)).astype(np.float32)
+    K0, K1 = random_intrinsics(rng, b, h, w), random_intrinsics(rng, b, h, w)
+    T = random_poses(rng, b)
+    p0 = geometry.unproject_depth(depth, K0.astype(np.float32), device=device)
+    np.testing.assert_allclose(p0.numpy(), ref.unproject(depth, K0), rtol=1e-5, atol=1e-6)
+    p1 = geometry.transform_points(p0, T.astype(np.float32), device=device)
+    want1 = ref.transform(ref.unproject(depth, K0), T)
+    np.testing.assert_allclose(p1.numpy(), want1, rtol=1e-5, atol=1e-5)
+    s = geometry.project_points(p1, K1.astype(np.float32), device=device).numpy()
+    want = ref.project(want1, K1)
+    np.testing.assert_allclose(s, want, rtol=1e-5, atol=1e-3)
+    fused = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device).numpy()
+    np.testing.assert_allclose(fused, want, rtol=1e-5, atol=1e-3)
+
+
+def test_project_behind_camera_gives_finite_placeholder(device):
+    p = np.array([[[[1.0, 2.0, -1.0], [0.0, 0.0, 0.0]]]], np.float32)
+    K = np.eye(3, dtype=np.float32)[None]
+    s = geometry.project_points(p, K, device=device).numpy()
+    assert np.all(np.isfinite(s)) and s[0, 0, 0, 2] == -1 and s[0, 0, 1, 2] == 0
+
+
+def test_cull_depth_edges_matches_reference(device, rng):
+    depth = rng.uniform(1, 1.1, (2, 20, 30)).astype(np.float32)
+    depth[:, :, 15:] *= 2  # a step: a depth edge down the middle
+    depth[0, 5, 5] = 0
+    out = geometry.cull_depth_edges(depth, rtol=0.05, device=device).numpy()
+    np.testing.assert_array_equal(out, ref.cull(depth, 0.05))
+    assert out[:, :, 14].sum() == 0 and out[0, 4:6, 4:6].sum() == 0
+
+
+def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
+    depth = smooth_depth(rng, b, h, w, 1.5, 1.65)  # gentle enough that most cells are drawn
+    depth[0, 2:5, 3:7] *= 0.6  # an occluder with depth edges
+    K0, K1 = random_intrinsics(rng, b, h, w), random_intrinsics(rng, b, h1, w1)
+    T = random_poses(rng, b)
+    return depth, K0, K1, T, (h1, w1)
+
+
+def test_rasterize_matches_brute_force_reference(device, rng):
+    depth, K0, K1, T, size1 = _random_scene(rng)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, rtol=0.04, device=device)
+    hits = wp.zeros((depth.shape[0], *size1), dtype=wp.int32, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, near=1e-3, device=device, out_hits=hits).numpy()
+    s_np, c_np = screen.numpy(), cells.numpy()
+    winner, zbuf, ref_hits = ref.rasterize(s_np, c_np, size1, 1e-3)
+    empty = keys == raster.EMPTY_KEY
+    np.testing.assert_array_equal(empty, winner < 0)  # exact coverage
+    np.testing.assert_array_equal(hits.numpy(), ref_hits)
+    got_tri = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
+    got_z = (keys >> np.uint64(32)).astype(np.uint32).view(np.float32)
+    np.testing.assert_allclose(got_z[~empty], zbuf[~empty], rtol=1e-5)
+    # winners agree wherever the depth test is not a float32 near-tie
+    same = got_tri[~empty] == winner[~empty]
+    assert same.mean() > 0.99
+    assert (~empty).sum() > 0.5 * empty.size
+
+
+def test_resolve_matches_reference(device, rng):
+    depth, K0, K1, T, size1 = _random_scene(rng)
+    attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], 4)).astype(np.float32)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, device=device)
+    out = raster.resolve_pixels(keys, screen, depth, attributes, device=device)
+    k = keys.numpy()
+    winner = np.where(k == raster.EMPTY_KEY, -1, (k & np.uint64(0xFFFFFFFF)).astype(np.int64))
+    d1, corr, attr = ref.resolve(winner, screen.numpy(), depth, attributes[None])
+    valid = winner >= 0
+    np.testing.assert_array_equal(out.valid.numpy().astype(bool), valid)
+    np.testing.assert_allclose(out.depth.numpy(), d1, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(out.corr.numpy()[valid], corr[valid], atol=2e-4)
+    assert np.isnan(out.corr.numpy()[~valid]).all()
+    np.testing.assert_allclose(out.attributes.numpy(), attr, rtol=1e-4, atol=2e-3)
+
+
+def test_launch_functions_reject_bad_shapes(device):
+    with pytest.raises(ShapeError, match="K"):
+        geometry.unproject_depth(np.ones((2, 4, 4), np.float32), np.ones((3, 3, 3), np.float32), device=device)
+    with pytest.raises(ShapeError, match="depth"):
+        geometry.unproject_depth(np.ones((4, 4), np.float32), np.ones((1, 3, 3), np.float32), device=device)
+    with pytest.raises(ShapeError, match="trailing"):
+        geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.ones((1, 4, 4), np.float32), device=device)
+    with pytest.raises(ShapeError, match="cell_keep"):
+        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 4, 4), np.uint8), size1=(4, 4), device=device)
+    with pytest.raises(InvalidValueError, match="near"):
+        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
+    with pytest.raises(ShapeError, match="out"):
+        geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
