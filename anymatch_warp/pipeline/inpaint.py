@@ -1,0 +1,303 @@
+"""The inpainting stage: fill the disocclusion holes of rendered novel views.
+
+Input: rendered views (B, H, W, 3) uint8 RGB and their hole masks (B, H, W) bool (True = no
+rendered surface). The holes are first dilated by ``InpaintConfig.dilate`` pixels (an elliptic
+structuring element of diameter 2·dilate + 1), because pixels next to a hole are often stretched
+or half-covered; the dilated mask is what the backend fills and what the result reports as
+inpainted (those pixels must be left out of the ground-truth correspondence mask).
+
+Outside the dilated mask the output is the rendered view, bit for bit: every backend's output
+is pasted back only inside the mask (learned models, diffusion especially, change unmasked
+pixels too). Images without holes are not passed to the backend at all.
+
+Backends (``InpaintConfig.backend``):
+
+- ``"opencv"`` (default, no weights): ``cv2.inpaint`` with Telea (or Navier-Stokes), radius
+  ``radius`` px.
+- ``"lama"``: a LaMa ONNX export from a local file. The layout is read from the session's inputs:
+  two inputs (image [1, 3, H, W] in [0, 1], mask [1, 1, H, W] with 1 = hole; the mask input is
+  the one whose name contains "mask", else the one with 1 channel) or one input [1, 4, H, W]
+  (RGB in [0, 1] with the hole zeroed, then the mask). A graph with a fixed H×W (e.g. 512×512) gets
+  the view resized to it (image area/linear, mask nearest) and its output resized back
+  (linear); a dynamic graph gets the view reflect-padded to a multiple of 32 and the output
+  cropped. The output [1, 3, H, W] is divided by ``lama_output_max`` (None: 255 for the
+  two-input layout, whose common exports scale by 255 inside the graph; 1 for the 4-channel one).
+- ``"sd2"``: Stable Diffusion 2 inpainting through diffusers (optional extra) from a local model
+  directory, ``local_files_only=True``; mask white = repaint; sizes rounded to multiples of 8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Mapping, Protocol
+
+import cv2
+import numpy as np
+
+from anymatch_warp.errors import ConfigError, ModelError, ShapeError
+from anymatch_warp.pipeline.backends import (
+    config_from_dict,
+    device_name,
+    file_sha256,
+    one_line_reason,
+    open_onnx_session,
+)
+
+
+@dataclass(frozen=True)
+class InpaintConfig:
+    """Inpainting stage settings.
+
+    Attributes:
+        backend: ``"opencv"``, ``"lama"`` or ``"sd2"``.
+        dilate: hole dilation margin in pixels (0 = fill the holes exactly).
+        method: OpenCV algorithm, ``"telea"`` or ``"ns"``.
+        radius: OpenCV inpainting radius in pixels.
+        weights: LaMa ``.onnx`` file or SD2 model directory (local, never downloaded).
+        lama_output_max: value of a white pixel in the LaMa output; None chooses by layout.
+        prompt: SD2 text prompt.
+        sd_steps: SD2 denoising steps.
+        sd_guidance: SD2 classifier-free guidance scale.
+        device: ``"auto"``, ``"cpu"`` or ``"cuda:N"`` (LaMa, SD2).
+    """
+
+    backend: Literal["opencv", "lama", "sd2"] = "opencv"
+    dilate: int = 2
+    method: Literal["telea", "ns"] = "telea"
+    radius: int = 3
+    weights: str | None = None
+    lama_output_max: float | None = None
+    prompt: str = ""
+    sd_steps: int = 30
+    sd_guidance: float = 7.5
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("opencv", "lama", "sd2"):
+            raise ConfigError(f"inpaint.backend: expected 'opencv', 'lama' or 'sd2', got {self.backend!r}")
+        if self.backend != "opencv" and not self.weights:
+            raise ConfigError(f"inpaint.weights: backend {self.backend!r} needs a local model path")
+        if int(self.dilate) < 0 or int(self.radius) < 1:
+            raise ConfigError(f"inpaint.dilate/radius: expected dilate >= 0 and radius >= 1, got {self.dilate!r}, {self.radius!r}")
+        if self.method not in ("telea", "ns"):
+            raise ConfigError(f"inpaint.method: expected 'telea' or 'ns', got {self.method!r}")
+        if self.lama_output_max is not None and not self.lama_output_max > 0:
+            raise ConfigError(f"inpaint.lama_output_max: expected None or > 0, got {self.lama_output_max!r}")
+        if int(self.sd_steps) < 1:
+            raise ConfigError(f"inpaint.sd_steps: expected >= 1, got {self.sd_steps!r}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "InpaintConfig":
+        """Build from a mapping (e.g. parsed YAML); unknown keys are a ConfigError."""
+        return config_from_dict(cls, values, "inpaint")
+
+
+@dataclass
+class InpaintResult:
+    """Output of the inpainting stage.
+
+    Attributes:
+        images: (B, H, W, 3) uint8 RGB; equal to the input outside ``masks``.
+        masks: (B, H, W) bool, True = pixel made by the inpainter (the dilated holes).
+        backend: name of the backend, e.g. ``"opencv-telea-r3"``, ``"lama:big-lama.onnx"``.
+        weights_sha256: hex digest of the weights file (None for OpenCV and SD2 directories).
+    """
+
+    images: np.ndarray
+    masks: np.ndarray
+    backend: str
+    weights_sha256: str | None = None
+
+
+class Inpainter(Protocol):
+    """Fills one view: ``name`` is recorded with the result."""
+
+    name: str
+
+    def __call__(self, image: np.ndarray, mask: np.ndarray, seed: int) -> np.ndarray:
+        """image (H, W, 3) uint8 RGB, mask (H, W) bool (True = fill) → (H, W, 3) uint8 RGB."""
+        ...
+
+
+def dilate_holes(holes: np.ndarray, margin: int) -> np.ndarray:
+    """(B, H, W) bool holes grown by ``margin`` px (elliptic element, diameter 2·margin + 1)."""
+    if margin == 0:
+        return holes.copy()
+    element = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))
+    return np.stack([cv2.dilate(h.astype(np.uint8), element) > 0 for h in holes])
+
+
+class OpencvInpainter:
+    """``cv2.inpaint`` (Telea or Navier-Stokes): no weights, CPU, blurry on large holes."""
+
+    weights_sha256 = None
+
+    def __init__(self, method: str = "telea", radius: int = 3):
+        self.flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+        self.radius = int(radius)
+        self.name = f"opencv-{method}-r{self.radius}"
+
+    def __call__(self, image, mask, seed):
+        # cv2 treats 3-channel input as BGR only by name: the fill is per channel, so RGB is fine.
+        return cv2.inpaint(image, mask.astype(np.uint8), self.radius, self.flag)
+
+
+class LamaInpainter:
+    """A LaMa ONNX export in either input layout (see the module docstring)."""
+
+    def __init__(self, path: str | Path, *, device: Any = "auto", output_max: float | None = None):
+        self.path = Path(path)
+        self.session = open_onnx_session(self.path, device=device, n_inputs=(1, 2))
+        inputs = self.session.get_inputs()
+        shapes = [list(i.shape) for i in inputs]
+        if any(len(s) != 4 for s in shapes):
+            raise ModelError(self.path, f"inputs must be NCHW, got shapes {shapes}")
+        if len(inputs) == 2:
+            by_name = [i for i, x in enumerate(inputs) if "mask" in x.name.lower()]
+            by_channels = [i for i, s in enumerate(shapes) if s[1] == 1]
+            pick = by_name if len(by_name) == 1 else by_channels
+            if len(pick) != 1:
+                raise ModelError(self.path, f"cannot tell the mask input among {[i.name for i in inputs]}")
+            self.mask_name = inputs[pick[0]].name
+            self.image_name = inputs[1 - pick[0]].name
+            self.layout = "image+mask"
+        else:
+            if isinstance(shapes[0][1], int) and shapes[0][1] != 4:
+                raise ModelError(self.path, f"a single-input LaMa takes 4 channels (RGB + mask), got {shapes[0][1]}")
+            self.image_name, self.mask_name, self.layout = inputs[0].name, None, "rgbm"
+        h, w = shapes[0][2], shapes[0][3]
+        self.fixed = (h, w) if isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0 else None
+        self.output_max = float(output_max if output_max is not None else (255.0 if self.layout == "image+mask" else 1.0))
+        self.name = f"lama:{self.path.name}"
+        self.weights_sha256 = file_sha256(self.path)
+
+    def _fit(self, image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, w = mask.shape
+        if self.fixed is not None:
+            fh, fw = self.fixed
+            interp = cv2.INTER_AREA if fh * fw < h * w else cv2.INTER_LINEAR
+            im = cv2.resize(image, (fw, fh), interpolation=interp)
+            m = cv2.resize(mask.astype(np.uint8), (fw, fh), interpolation=cv2.INTER_NEAREST_EXACT) > 0
+            return im, m
+        ph, pw = -h % 32, -w % 32
+        im = cv2.copyMakeBorder(image, 0, ph, 0, pw, cv2.BORDER_REFLECT_101) if ph or pw else image
+        m = np.pad(mask, ((0, ph), (0, pw))) if ph or pw else mask
+        return im, m
+
+    def __call__(self, image, mask, seed):
+        h, w = mask.shape
+        im, m = self._fit(image, mask)
+        x = im.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
+        mk = m.astype(np.float32)[None, None]
+        if self.layout == "image+mask":
+            feeds = {self.image_name: x, self.mask_name: mk}
+        else:
+            feeds = {self.image_name: np.concatenate([x * (1.0 - mk), mk], axis=1)}
+        try:
+            y = np.asarray(self.session.run(None, feeds)[0], np.float32)
+        except Exception as exc:
+            raise ModelError(self.path, f"inference failed ({one_line_reason(exc)})") from None
+        if y.shape != (1, 3) + m.shape:
+            raise ModelError(self.path, f"output shape {y.shape}, expected {(1, 3) + m.shape}")
+        out = np.clip(y[0].transpose(1, 2, 0) * (255.0 / self.output_max), 0, 255)
+        out = np.rint(out).astype(np.uint8)
+        if self.fixed is not None:
+            return cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR) if out.shape[:2] != (h, w) else out
+        return np.ascontiguousarray(out[:h, :w])
+
+
+class Sd2Inpainter:
+    """Stable Diffusion 2 inpainting (diffusers) from a local directory; never downloads."""
+
+    weights_sha256 = None
+
+    def __init__(self, path: str | Path, *, device: Any = "auto", prompt: str = "", steps: int = 30, guidance: float = 7.5):
+        self.path = Path(path)
+        try:
+            from diffusers import StableDiffusionInpaintPipeline
+        except ImportError:
+            raise ModelError(
+                self.path, "the sd2 backend needs diffusers (pip install 'anymatch-warp[diffusers]')"
+            ) from None
+        if not self.path.is_dir():
+            raise ModelError(self.path, "no such model directory (a local diffusers folder with model_index.json)")
+        import torch
+
+        self._torch = torch
+        self.device = device_name(device)
+        dtype = torch.float16 if self.device.startswith("cuda") else torch.float32
+        try:
+            pipe = StableDiffusionInpaintPipeline.from_pretrained(str(self.path), torch_dtype=dtype, local_files_only=True)
+        except Exception as exc:
+            raise ModelError(self.path, f"not a loadable diffusers inpainting model ({one_line_reason(exc)})") from None
+        pipe.set_progress_bar_config(disable=True)
+        self.pipe = pipe.to(self.device)
+        self.prompt, self.steps, self.guidance = prompt, int(steps), float(guidance)
+        self.name = f"sd2:{self.path.name}"
+
+    def __call__(self, image, mask, seed):
+        from PIL import Image
+
+        h, w = mask.shape
+        th, tw = max(8, round(h / 8) * 8), max(8, round(w / 8) * 8)  # latents are 1/8 size
+        generator = self._torch.Generator(device=self.device).manual_seed(int(seed))
+        result = self.pipe(
+            prompt=self.prompt,
+            image=Image.fromarray(image),
+            mask_image=Image.fromarray(mask.astype(np.uint8) * 255),  # white = repaint
+            height=th,
+            width=tw,
+            num_inference_steps=self.steps,
+            guidance_scale=self.guidance,
+            generator=generator,
+        ).images[0]
+        out = np.asarray(result.convert("RGB"))
+        return out if out.shape[:2] == (h, w) else cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def make_inpainter(config: InpaintConfig) -> Inpainter:
+    """The backend ``config.backend`` names, loaded once for many batches."""
+    if config.backend == "opencv":
+        return OpencvInpainter(config.method, config.radius)
+    if config.backend == "lama":
+        return LamaInpainter(config.weights, device=config.device, output_max=config.lama_output_max)
+    return Sd2Inpainter(config.weights, device=config.device, prompt=config.prompt, steps=config.sd_steps, guidance=config.sd_guidance)
+
+
+def inpaint(
+    images: np.ndarray, holes: np.ndarray, inpainter: Inpainter, *, dilate: int = 2, seeds: np.ndarray | None = None
+) -> InpaintResult:
+    """The inpainting stage over a batch.
+
+    Args:
+        images: (B, H, W, 3) uint8 RGB rendered novel views.
+        holes: (B, H, W) bool, True = no rendered surface.
+        inpainter: from :func:`make_inpainter`.
+        dilate: hole margin in pixels (``InpaintConfig.dilate``).
+        seeds: optional (B,) int per-sample noise seeds (used by ``sd2``), e.g. drawn from each
+            sample's own generator; default 0..B-1.
+
+    Returns:
+        InpaintResult: filled views, bit-identical to ``images`` outside the dilated holes.
+    """
+    images, holes = np.asarray(images), np.asarray(holes)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ShapeError("images", "(B, H, W, 3) uint8", f"{images.shape} {images.dtype}")
+    if holes.shape != images.shape[:3] or holes.dtype != np.bool_:
+        raise ShapeError("holes", f"{images.shape[:3]} bool", f"{holes.shape} {holes.dtype}")
+    if int(dilate) < 0:
+        raise ConfigError(f"inpaint.dilate: expected >= 0, got {dilate!r}")
+    if seeds is not None and np.asarray(seeds).shape != (images.shape[0],):
+        raise ShapeError("seeds", f"({images.shape[0]},)", np.asarray(seeds).shape)
+    masks = dilate_holes(holes, int(dilate))
+    out = images.copy()
+    for i in range(images.shape[0]):
+        if not masks[i].any():
+            continue
+        seed = int(seeds[i]) if seeds is not None else i
+        filled = np.asarray(inpainter(images[i], masks[i], seed))
+        if filled.shape != images.shape[1:] or filled.dtype != np.uint8:
+            raise ShapeError(f"{inpainter.name} output", f"{images.shape[1:]} uint8", f"{filled.shape} {filled.dtype}")
+        out[i][masks[i]] = filled[masks[i]]  # paste back: only hole pixels come from the model
+    return InpaintResult(out, masks, inpainter.name, getattr(inpainter, "weights_sha256", None))

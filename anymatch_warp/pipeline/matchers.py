@@ -1,0 +1,593 @@
+"""Image matchers behind one small protocol, for the SGCV filter and for evaluation.
+
+    matcher = make_matcher("dis")                # or "sift", "loftr", "roma", "command"
+    m = matcher.match(image0, image1)           # Matches(kpts0, kpts1, confidence)
+
+Every backend returns :class:`Matches` in the project's pixel convention: the centre of the
+pixel at row i, column j is (x=j, y=i), in the pixel frame of the image as it was passed in
+(backends that resize or crop map their coordinates back). ``matcher.name`` is recorded in
+metadata beside each verdict.
+
+Backends:
+    - ``"dis"`` (:class:`DisFlowMatcher`), the SGCV default: OpenCV's dense DIS optical flow
+      sampled on a grid, kept where forward and backward flow agree. It needs no weights and,
+      like RoMa (the paper's verifier), gives dense matches over the whole overlap, so its PCK
+      measures how much of the image is geometrically consistent rather than how many corners
+      a detector happened to fire on. SGCV compares an image with its own re-rendered view
+      (small, smooth motion, same modality), which is optical flow's home ground.
+    - ``"sift"`` (:class:`SiftMatcher`): OpenCV SIFT with Lowe's ratio test (and a mutual check).
+    - ``"loftr"`` (:class:`LoftrMatcher`): kornia's LoFTR with weights from a local file.
+    - ``"roma"`` (:class:`RomaMatcher`): RoMa through the optional ``romatch`` package, with
+      weights from local files.
+    - ``"command"`` (:class:`CommandMatcher`): any external program, run on two image files,
+      writing a matches file.
+
+Networks are imported lazily, weights come only from paths the user gives (never downloaded),
+and a missing or unusable weights file is a one-line :class:`~anymatch_warp.errors.ModelError`.
+"""
+
+from __future__ import annotations
+
+import inspect
+import shlex
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
+from anymatch_warp.pipeline.backends import _load_torch_module, device_name, one_line_reason, register_architecture
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Putative correspondences between two images.
+
+    Attributes:
+        kpts0: (N, 2) float32, pixel (x, y) in image 0; pixel centres at integer coordinates.
+        kpts1: (N, 2) float32, pixel (x, y) in image 1, same convention; row k matches row k of kpts0.
+        confidence: (N,) float32, the backend's score, higher is better (range backend-specific).
+    """
+
+    kpts0: np.ndarray
+    kpts1: np.ndarray
+    confidence: np.ndarray
+
+    def __post_init__(self) -> None:
+        # Accept empty inputs of any shape as "no match"; everything else must be exact.
+        for name in ("kpts0", "kpts1"):
+            a = np.asarray(getattr(self, name))
+            if a.size == 0:
+                a = np.zeros((0, 2), np.float32)
+            if a.ndim != 2 or a.shape[1] != 2:
+                raise ShapeError(name, "(N, 2)", a.shape)
+            object.__setattr__(self, name, np.ascontiguousarray(a, dtype=np.float32))
+        c = np.asarray(self.confidence)
+        if c.size == 0:
+            c = np.zeros((0,), np.float32)
+        n = self.kpts0.shape[0]
+        if self.kpts1.shape[0] != n:
+            raise ShapeError("kpts1", f"({n}, 2) as kpts0", self.kpts1.shape)
+        if c.shape != (n,):
+            raise ShapeError("confidence", f"({n},) as kpts0", c.shape)
+        object.__setattr__(self, "confidence", np.ascontiguousarray(c, dtype=np.float32))
+
+    def __len__(self) -> int:
+        return int(self.kpts0.shape[0])
+
+
+@runtime_checkable
+class Matcher(Protocol):
+    """Two images in, :class:`Matches` out; ``name`` goes into metadata."""
+
+    name: str
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0: (H0, W0, 3) uint8 RGB (or (H, W) gray), image1: (H1, W1, 3) → Matches."""
+        ...
+
+
+# ---- image intake ------------------------------------------------------------------------------
+
+
+def as_rgb_uint8(image: Any, name: str) -> np.ndarray:
+    """Take an image as (H, W, 3) uint8 RGB.
+
+    Args:
+        image: (H, W, 3) or (H, W, 1) or (H, W), uint8 [0, 255] or float in [0, 1]; a torch
+            tensor is moved to the host. Single-channel images (a depth or event rendering) are
+            repeated to three channels.
+        name: the argument's name, for errors.
+
+    Raises:
+        ShapeError: any other shape or dtype, or an image smaller than 2 × 2.
+    """
+    if type(image).__module__.split(".")[0] == "torch":
+        image = image.detach().cpu().numpy()
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] != 3 or min(a.shape[:2]) < 2:
+        raise ShapeError(name, "(H, W, 3), (H, W, 1) or (H, W) with H, W >= 2", a.shape)
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise InvalidValueError(name, "float image has non-finite values")
+        return np.ascontiguousarray(np.clip(np.rint(a * 255.0), 0, 255).astype(np.uint8))
+    raise ShapeError(name, "dtype uint8 or float in [0, 1]", a.dtype)
+
+
+def _gray(image_rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY)
+
+
+def _rescale_points(points: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
+    """Map pixel-centre coordinates of a resized image back to the original: x = (x' + ½)·s − ½."""
+    out = np.empty_like(points, dtype=np.float32)
+    out[:, 0] = (points[:, 0] + 0.5) * scale_x - 0.5
+    out[:, 1] = (points[:, 1] + 0.5) * scale_y - 0.5
+    return out
+
+
+# ---- SIFT --------------------------------------------------------------------------------------
+
+
+class SiftMatcher:
+    """OpenCV SIFT keypoints, brute-force L2 descriptor matching, Lowe's ratio test.
+
+    A match i → j is kept when the nearest descriptor distance is below ``ratio`` times the
+    second nearest (Lowe 2004 suggests 0.8; lower is stricter) and, with ``mutual``, when i is
+    also j's nearest neighbour in image 0. ``confidence`` = 1 − d1/d2, in (0, 1 − ratio].
+    Keypoint positions are OpenCV's, whose pixel centres are at integer coordinates.
+
+    Args:
+        ratio: Lowe's ratio threshold, in (0, 1].
+        mutual: also require the match to be the nearest neighbour from image 1 to image 0.
+        max_keypoints: most keypoints per image (SIFT's strongest), 0 = no limit.
+        contrast_threshold: SIFT's DoG contrast threshold (OpenCV default 0.04).
+    """
+
+    name = "sift"
+
+    def __init__(self, *, ratio: float = 0.8, mutual: bool = True, max_keypoints: int = 8000,
+                 contrast_threshold: float = 0.04):
+        if not 0.0 < float(ratio) <= 1.0:
+            raise ConfigError(f"sift ratio: expected a value in (0, 1], got {ratio!r}")
+        if int(max_keypoints) < 0:
+            raise ConfigError(f"sift max_keypoints: expected >= 0, got {max_keypoints!r}")
+        self.ratio, self.mutual, self.max_keypoints = float(ratio), bool(mutual), int(max_keypoints)
+        self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=float(contrast_threshold))
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0, image1: (H, W, 3) uint8 RGB (or gray) → Matches (empty when either has < 2 keypoints)."""
+        g0, g1 = _gray(as_rgb_uint8(image0, "image0")), _gray(as_rgb_uint8(image1, "image1"))
+        kp0, d0 = self._sift.detectAndCompute(g0, None)
+        kp1, d1 = self._sift.detectAndCompute(g1, None)
+        if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
+            return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+        bf = cv2.BFMatcher(cv2.NORM_L2)
+        knn = bf.knnMatch(d0, d1, k=2)
+        back = {m.queryIdx: m.trainIdx for m, in bf.knnMatch(d1, d0, k=1)} if self.mutual else None
+        rows = []
+        for pair in knn:
+            if len(pair) < 2:
+                continue
+            best, second = pair
+            if best.distance >= self.ratio * second.distance:
+                continue
+            if back is not None and back.get(best.trainIdx) != best.queryIdx:
+                continue
+            conf = 1.0 - best.distance / max(second.distance, 1e-12)
+            rows.append((*kp0[best.queryIdx].pt, *kp1[best.trainIdx].pt, conf))
+        if not rows:
+            return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+        r = np.asarray(rows, np.float64)
+        order = np.argsort(-r[:, 4], kind="stable")
+        r = r[order]
+        return Matches(r[:, 0:2], r[:, 2:4], r[:, 4])
+
+
+# ---- DIS optical flow --------------------------------------------------------------------------
+
+_DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+class DisFlowMatcher:
+    """Dense matches from OpenCV's DIS optical flow, with a forward–backward consistency check.
+
+    The forward flow F01 (image 0 → 1) is read at grid points p of image 0 (every ``grid_step``
+    pixels, starting at ``grid_step // 2``), giving q = p + F01(p). The backward flow F10
+    (image 1 → 0) is sampled bilinearly at q; the match is kept when q lies inside image 1 and
+    ‖q + F10(q) − p‖ < ``fb_threshold`` px. ``confidence`` = 1 − that error / ``fb_threshold``.
+
+    DIS needs equal sizes: a differently sized image 1 is resized to image 0's size first and its
+    coordinates are mapped back.
+
+    Args:
+        preset: ``"medium"`` (default: OpenCV's most accurate preset, coarse-to-fine with more
+            patch iterations and variational refinement), ``"fast"`` or ``"ultrafast"``.
+        grid_step: spacing of the sampling grid in pixels (4 → 16 384 candidates on 512 × 512).
+        fb_threshold: forward–backward error in pixels above which a match is dropped.
+        max_matches: keep at most this many, the most consistent first; None = all.
+    """
+
+    name = "dis"
+
+    def __init__(self, *, preset: str = "medium", grid_step: int = 4, fb_threshold: float = 1.0,
+                 max_matches: int | None = None):
+        if preset not in _DIS_PRESETS:
+            raise ConfigError(f"dis preset: expected one of {sorted(_DIS_PRESETS)}, got {preset!r}")
+        if int(grid_step) < 1:
+            raise ConfigError(f"dis grid_step: expected >= 1, got {grid_step!r}")
+        if not float(fb_threshold) > 0:
+            raise ConfigError(f"dis fb_threshold: expected > 0, got {fb_threshold!r}")
+        if max_matches is not None and int(max_matches) < 1:
+            raise ConfigError(f"dis max_matches: expected None or >= 1, got {max_matches!r}")
+        self.preset, self.grid_step, self.fb_threshold = preset, int(grid_step), float(fb_threshold)
+        self.max_matches = None if max_matches is None else int(max_matches)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0: (H0, W0, 3) uint8 RGB, image1: (H1, W1, 3) → Matches on image 0's grid."""
+        g0, g1 = _gray(as_rgb_uint8(image0, "image0")), _gray(as_rgb_uint8(image1, "image1"))
+        h0, w0 = g0.shape
+        h1, w1 = g1.shape
+        if (h1, w1) != (h0, w0):
+            g1 = cv2.resize(g1, (w0, h0), interpolation=cv2.INTER_AREA if h1 * w1 > h0 * w0 else cv2.INTER_LINEAR)
+        dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.preset])
+        flow01 = dis.calc(g0, g1, None)
+        flow10 = dis.calc(g1, g0, None)
+        s = self.grid_step
+        ys, xs = np.meshgrid(np.arange(s // 2, h0, s), np.arange(s // 2, w0, s), indexing="ij")
+        p = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
+        q = p + flow01[ys.ravel(), xs.ravel()]
+        inside = (q[:, 0] >= 0) & (q[:, 0] <= w0 - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h0 - 1)
+        back = cv2.remap(flow10, q[:, 0:1].copy(), q[:, 1:2].copy(), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+        err = np.linalg.norm(q + back - p, axis=1)
+        keep = inside & (err < self.fb_threshold)
+        p, q, err = p[keep], q[keep], err[keep]
+        order = np.argsort(err, kind="stable")
+        if self.max_matches is not None:
+            order = order[: self.max_matches]
+        p, q, err = p[order], q[order], err[order]
+        if (h1, w1) != (h0, w0):
+            q = _rescale_points(q, w1 / w0, h1 / h0)
+        return Matches(p, q, 1.0 - err / self.fb_threshold)
+
+
+# ---- LoFTR (kornia) ----------------------------------------------------------------------------
+
+
+def _kornia_loftr():
+    import kornia.feature
+
+    return kornia.feature.LoFTR(pretrained=None)
+
+
+def load_loftr(weights: str | Path, *, device: Any = "cpu"):
+    """Build kornia's LoFTR and load a local state dict into it (``torch.load(weights_only=True)``).
+
+    Args:
+        weights: a ``.pt/.pth/.ckpt`` file holding a kornia LoFTR state dict, bare or under a
+            ``"state_dict"`` key (as kornia's own released checkpoints are).
+        device: ``"auto"``, ``"cpu"`` or ``"cuda:N"``.
+
+    Returns:
+        the ``kornia.feature.LoFTR`` module in eval mode on ``device``.
+
+    Raises:
+        ModelError: the file is missing, not a torch file, or not LoFTR weights.
+    """
+    p = Path(weights)
+    if not p.is_file():
+        raise ModelError(p, "no such LoFTR weights file")
+    register_architecture("kornia.LoFTR", _kornia_loftr)
+    return _load_torch_module(p, "kornia.LoFTR", {}, device_name(device))
+
+
+class LoftrMatcher:
+    """LoFTR (Sun et al. 2021) through kornia, on grayscale images.
+
+    The images are converted to gray [0, 1], optionally resized so their longer side is
+    ``long_side``, then cropped at the bottom/right to multiples of 8 (LoFTR's coarse stride; the
+    crop leaves coordinates unchanged). kornia returns coordinates in the reference frame where
+    pixel centres sit at +0.5 (see ``kornia.feature.LoFTR``'s Convention), so 0.5 is subtracted,
+    then resized coordinates are mapped back to the input image.
+
+    Args:
+        weights: local LoFTR state dict (see :func:`load_loftr`).
+        long_side: resize each image so its longer side has this many pixels (LoFTR's MegaDepth
+            test uses 840 for image pairs of about that size); None = native size.
+        match_threshold: minimum coarse dual-softmax confidence of a match, in [0, 1) (LoFTR's
+            ``match_coarse.thr``, 0.2 in its released configs).
+        device: ``"auto"``, ``"cpu"`` or ``"cuda:N"``.
+    """
+
+    name = "loftr"
+
+    def __init__(self, weights: str | Path, *, long_side: int | None = None, match_threshold: float = 0.2,
+                 device: Any = "auto"):
+        if long_side is not None and int(long_side) < 8:
+            raise ConfigError(f"loftr long_side: expected None or >= 8, got {long_side!r}")
+        if not 0.0 <= float(match_threshold) < 1.0:
+            raise ConfigError(f"loftr match_threshold: expected a value in [0, 1), got {match_threshold!r}")
+        self.long_side = None if long_side is None else int(long_side)
+        self.device = device_name(device)
+        self.weights = Path(weights)
+        self.model = load_loftr(weights, device=self.device)
+        self.model.coarse_matching.thr = float(match_threshold)
+
+    def _prepare(self, image: np.ndarray, name: str):
+        import torch
+
+        g = _gray(as_rgb_uint8(image, name))
+        h, w = g.shape
+        scale = 1.0 if self.long_side is None else self.long_side / max(h, w)
+        nh, nw = max(8, int(round(h * scale))), max(8, int(round(w * scale)))
+        if (nh, nw) != (h, w):
+            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_AREA if nh * nw < h * w else cv2.INTER_LINEAR)
+        ch, cw = nh - nh % 8, nw - nw % 8
+        t = torch.from_numpy(np.ascontiguousarray(g[:ch, :cw])).float().div_(255.0)[None, None]
+        return t.to(self.device), w / nw, h / nh
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0, image1: (H, W, 3) uint8 RGB (or gray), at least 8 × 8 → Matches."""
+        import torch
+
+        t0, sx0, sy0 = self._prepare(image0, "image0")
+        t1, sx1, sy1 = self._prepare(image1, "image1")
+        with torch.inference_mode():
+            try:
+                out = self.model({"image0": t0, "image1": t1})
+            except Exception as exc:
+                raise ModelError(self.weights, f"LoFTR inference failed ({one_line_reason(exc)})") from None
+        k0 = out["keypoints0"].float().cpu().numpy().reshape(-1, 2) - 0.5
+        k1 = out["keypoints1"].float().cpu().numpy().reshape(-1, 2) - 0.5
+        conf = out["confidence"].float().cpu().numpy().reshape(-1)
+        return Matches(_rescale_points(k0, sx0, sy0), _rescale_points(k1, sx1, sy1), conf)
+
+
+# ---- RoMa (romatch) ----------------------------------------------------------------------------
+
+
+def _write_png(image_rgb: np.ndarray, path: Path) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)):
+        raise ModelError(path, "could not write the temporary image for the matcher")
+
+
+class RomaMatcher:
+    """RoMa (Edstedt et al. 2024), the paper's SGCV verifier, through the optional ``romatch``.
+
+    Both weight files are required and read with ``torch.load(weights_only=True)``: ``romatch``
+    would otherwise download them. Images go through temporary PNG files because ``romatch``
+    re-reads its inputs from paths for the upsampling pass. ``num_matches`` matches are drawn
+    with RoMa's certainty-balanced sampler under a fixed torch seed (``seed``) inside a forked
+    RNG, so the result is reproducible and the caller's RNG state is untouched. RoMa's pixel
+    coordinates (pixel centres at +0.5) are shifted by −0.5, as its HPatches benchmark does.
+
+    Args:
+        weights: local ``roma_outdoor.pth`` / ``roma_indoor.pth``.
+        dinov2_weights: local ``dinov2_vitl14_pretrain.pth``.
+        variant: ``"outdoor"`` or ``"indoor"`` (which romatch constructor builds the model).
+        coarse_res: coarse resolution, a multiple of 14 (romatch default 560).
+        upsample_res: upsampling resolution (romatch default 864).
+        num_matches: matches sampled per pair (5000 as in RoMa's benchmarks).
+        seed: torch seed for the sampler.
+        device: ``"auto"``, ``"cpu"`` or ``"cuda:N"``.
+    """
+
+    name = "roma"
+
+    def __init__(self, weights: str | Path, dinov2_weights: str | Path, *, variant: str = "outdoor",
+                 coarse_res: int = 560, upsample_res: int = 864, num_matches: int = 5000, seed: int = 0,
+                 device: Any = "auto"):
+        try:
+            import romatch
+        except ImportError:
+            raise ModelError(
+                "romatch",
+                "the RoMa matcher needs the romatch package (pip install romatch) and local weight files "
+                "(weights=roma_outdoor.pth, dinov2_weights=dinov2_vitl14_pretrain.pth)",
+            ) from None
+        import torch
+
+        if variant not in ("outdoor", "indoor"):
+            raise ConfigError(f"roma variant: expected 'outdoor' or 'indoor', got {variant!r}")
+        if int(coarse_res) % 14 != 0 or int(coarse_res) <= 0:
+            raise ConfigError(f"roma coarse_res: expected a positive multiple of 14, got {coarse_res!r}")
+        if int(num_matches) < 1:
+            raise ConfigError(f"roma num_matches: expected >= 1, got {num_matches!r}")
+        self.device = device_name(device)
+        self.num_matches, self.seed = int(num_matches), int(seed)
+        states = []
+        for p in (Path(weights), Path(dinov2_weights)):
+            if not p.is_file():
+                raise ModelError(p, "no such RoMa weights file")
+            try:
+                state = torch.load(str(p), map_location=self.device, weights_only=True)
+            except Exception as exc:
+                raise ModelError(p, f"not a torch state-dict file ({one_line_reason(exc)})") from None
+            if not isinstance(state, dict):
+                raise ModelError(p, "the file holds no state dict")
+            states.append(state)
+        build = romatch.roma_outdoor if variant == "outdoor" else romatch.roma_indoor
+        try:
+            self.model = build(device=self.device, weights=states[0], dinov2_weights=states[1],
+                               coarse_res=int(coarse_res), upsample_res=int(upsample_res))
+        except Exception as exc:
+            raise ModelError(weights, f"weights do not fit RoMa {variant} ({one_line_reason(exc)})") from None
+        self.weights = Path(weights)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0: (H0, W0, 3) uint8 RGB, image1: (H1, W1, 3) → ``num_matches`` sampled Matches."""
+        import torch
+
+        a, b = as_rgb_uint8(image0, "image0"), as_rgb_uint8(image1, "image1")
+        with tempfile.TemporaryDirectory(prefix="anymatch-roma-") as tmp:
+            pa, pb = Path(tmp) / "image0.png", Path(tmp) / "image1.png"
+            _write_png(a, pa)
+            _write_png(b, pb)
+            devices = [torch.device(self.device).index or 0] if self.device.startswith("cuda") else []
+            with torch.random.fork_rng(devices=devices):
+                torch.manual_seed(self.seed)
+                try:
+                    warp, certainty = self.model.match(str(pa), str(pb), device=self.device)
+                    matches, conf = self.model.sample(warp, certainty, num=self.num_matches)
+                except Exception as exc:
+                    raise ModelError(self.weights, f"RoMa inference failed ({one_line_reason(exc)})") from None
+        k0, k1 = self.model.to_pixel_coordinates(matches, a.shape[0], a.shape[1], b.shape[0], b.shape[1])
+        return Matches(k0.float().cpu().numpy() - 0.5, k1.float().cpu().numpy() - 0.5,
+                       conf.float().cpu().numpy())
+
+
+# ---- external command --------------------------------------------------------------------------
+
+_OUTPUT_FORMATS = ("npz", "npy", "txt")
+
+
+def read_matches_file(path: str | Path) -> Matches:
+    """Read matches written by an external matcher.
+
+    Formats (chosen by suffix), coordinates in this project's pixel convention:
+        - ``.npz``: arrays ``kpts0`` (N, 2) and ``kpts1`` (N, 2), optional ``confidence`` (N,)
+          (default 1).
+        - ``.npy``: one (N, 4) or (N, 5) array, rows ``x0 y0 x1 y1 [confidence]``.
+        - ``.txt``: the same rows as text, whitespace-separated, ``#`` comments; an empty file
+          means no matches.
+
+    Raises:
+        ModelError: missing file, unknown suffix, unreadable or malformed content (naming the file).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ModelError(p, "the matcher command wrote no matches file")
+    suffix = p.suffix.lower().lstrip(".")
+    try:
+        if suffix == "npz":
+            with np.load(p, allow_pickle=False) as z:
+                if "kpts0" not in z or "kpts1" not in z:
+                    raise ModelError(p, f"expected arrays 'kpts0' and 'kpts1', found {sorted(z.files)}")
+                k0, k1 = np.asarray(z["kpts0"], np.float64), np.asarray(z["kpts1"], np.float64)
+                conf = np.asarray(z["confidence"], np.float64) if "confidence" in z else np.ones(len(k0))
+            rows = None
+        elif suffix in ("npy", "txt"):
+            rows = np.load(p, allow_pickle=False) if suffix == "npy" else np.loadtxt(p, ndmin=2)
+            rows = np.asarray(rows, np.float64)
+            if rows.size == 0:
+                rows = np.zeros((0, 4))
+            if rows.ndim != 2 or rows.shape[1] not in (4, 5):
+                raise ModelError(p, f"expected rows 'x0 y0 x1 y1 [confidence]' (N, 4|5), got shape {rows.shape}")
+            k0, k1 = rows[:, 0:2], rows[:, 2:4]
+            conf = rows[:, 4] if rows.shape[1] == 5 else np.ones(len(rows))
+        else:
+            raise ModelError(p, f"unknown matches file type {p.suffix!r}; expected .npz, .npy or .txt")
+    except ModelError:
+        raise
+    except Exception as exc:
+        raise ModelError(p, f"unreadable matches file ({one_line_reason(exc)})") from None
+    try:
+        m = Matches(k0, k1, conf)
+    except ShapeError as exc:
+        raise ModelError(p, f"malformed matches ({exc})") from None
+    if not (np.all(np.isfinite(m.kpts0)) and np.all(np.isfinite(m.kpts1))):
+        raise ModelError(p, "matches hold non-finite coordinates")
+    return m
+
+
+class CommandMatcher:
+    """Run an external matcher program on two image files and read the matches it writes.
+
+    ``command`` is a template split like a shell line (``shlex``) and run without a shell; the
+    placeholders ``{image0}``, ``{image1}`` (PNG files, RGB) and ``{output}`` (the matches file
+    to write, see :func:`read_matches_file`) are substituted in each word, e.g.
+    ``"python my_matcher.py --a {image0} --b {image1} --out {output}"``.
+
+    Args:
+        command: the template; must contain all three placeholders.
+        output_format: ``"npz"``, ``"npy"`` or ``"txt"``: the suffix of ``{output}``.
+        timeout: seconds before the program is killed (a ModelError).
+        name: the name recorded in metadata.
+    """
+
+    def __init__(self, command: str, *, output_format: str = "npz", timeout: float = 600.0, name: str = "command"):
+        try:
+            words = shlex.split(command)
+        except ValueError as exc:
+            raise ConfigError(f"matcher command: cannot parse {command!r} ({exc})") from None
+        missing = [k for k in ("{image0}", "{image1}", "{output}") if k not in command]
+        if not words or missing:
+            raise ConfigError(f"matcher command: the template must contain {missing or ['a program']}, got {command!r}")
+        if output_format not in _OUTPUT_FORMATS:
+            raise ConfigError(f"matcher output_format: expected one of {list(_OUTPUT_FORMATS)}, got {output_format!r}")
+        if not float(timeout) > 0:
+            raise ConfigError(f"matcher timeout: expected > 0 seconds, got {timeout!r}")
+        self.command, self.words = command, words
+        self.output_format, self.timeout, self.name = output_format, float(timeout), str(name)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0, image1: (H, W, 3) uint8 RGB (or gray) → the Matches the program wrote."""
+        a, b = as_rgb_uint8(image0, "image0"), as_rgb_uint8(image1, "image1")
+        with tempfile.TemporaryDirectory(prefix="anymatch-match-") as tmp:
+            paths = {"image0": Path(tmp) / "image0.png", "image1": Path(tmp) / "image1.png",
+                     "output": Path(tmp) / f"matches.{self.output_format}"}
+            _write_png(a, paths["image0"])
+            _write_png(b, paths["image1"])
+            # Substitute by plain replacement so braces elsewhere in the template stay literal.
+            args = []
+            for w in self.words:
+                for key, p in paths.items():
+                    w = w.replace("{" + key + "}", str(p))
+                args.append(w)
+            try:
+                proc = subprocess.run(args, capture_output=True, text=True, timeout=self.timeout)
+            except FileNotFoundError:
+                raise ModelError(args[0], "matcher program not found") from None
+            except subprocess.TimeoutExpired:
+                raise ModelError(args[0], f"matcher command timed out after {self.timeout:g} s") from None
+            if proc.returncode != 0:
+                tail = (proc.stderr or proc.stdout).strip().splitlines()
+                raise ModelError(args[0], f"matcher command exited with status {proc.returncode}"
+                                 + (f" ({tail[-1][:200]})" if tail else ""))
+            return read_matches_file(paths["output"])
+
+
+# ---- registry ----------------------------------------------------------------------------------
+
+MATCHERS: dict[str, type] = {
+    "dis": DisFlowMatcher,
+    "sift": SiftMatcher,
+    "loftr": LoftrMatcher,
+    "roma": RomaMatcher,
+    "command": CommandMatcher,
+}
+
+DEFAULT_SGCV_MATCHER = "dis"
+
+
+def make_matcher(name: str = DEFAULT_SGCV_MATCHER, /, **options: Any) -> Matcher:
+    """Build a matcher by name with its options (the keyword arguments of its class).
+
+    Raises:
+        ConfigError: an unknown name or option (the message lists the known ones).
+        ModelError: a backend's weights are missing or unusable.
+    """
+    if name not in MATCHERS:
+        raise ConfigError(f"matcher: unknown name {name!r}; known: {sorted(MATCHERS)}")
+    cls = MATCHERS[name]
+    try:
+        inspect.signature(cls).bind(**options)
+    except TypeError as exc:
+        params = [p for p in inspect.signature(cls).parameters]
+        raise ConfigError(f"matcher {name!r}: {exc}; options: {params}") from None
+    return cls(**options)

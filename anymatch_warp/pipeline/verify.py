@@ -1,0 +1,260 @@
+"""Sample-level geometric consistency verification (SGCV, paper section 3.4 and 4.1).
+
+A matcher is run on the single-modal pair (the source image and its inpainted novel view); its
+matches are scored against the exact ground truth the renderer produced (``corr0to1``,
+``visible0`` of :func:`anymatch_warp.pipeline.view.synthesize_views`), and the pair is kept when
+PCK@τ ≥ η (paper: τ = 5 px, η = 0.6, RoMa as matcher).
+
+    verdict = verify_pair(image0, image1, res.corr0to1[b], res.visible0[b], make_matcher("dis"))
+    verdict.kept, verdict.pck, verdict.to_dict()   # the scores go into the dataset index
+
+Differences from the paper's text, on purpose:
+    - The paper writes EPE as a *squared* norm (eq. 6) and then thresholds it at τ *pixels*
+      (eq. 7); a squared distance in px² against a px threshold is a unit slip, so EPE here is
+      the plain Euclidean distance ‖x1 − x̂1‖ in pixels, as RoMa's dense benchmark computes it.
+    - The paper divides by all N matches; here PCK is over the matches that *have* ground truth
+      (x0 inside view 0's visible region), as RoMa's benchmark averages over pixels with a valid
+      GT. Matches without GT say nothing about geometric consistency. ``n_matches`` and
+      ``n_valid`` are both reported, so the paper's ratio is ``pck * n_valid / n_matches``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from anymatch_warp.errors import ConfigError, InvalidValueError, ShapeError
+from anymatch_warp.pipeline.backends import config_from_dict
+from anymatch_warp.pipeline.matchers import Matcher, Matches
+
+
+def _host(x: Any) -> np.ndarray:
+    if type(x).__module__.split(".")[0] == "torch":
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def sample_correspondence(corr0to1: Any, visible0: Any, kpts0: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinearly sample the dense ground-truth map at sub-pixel points of view 0.
+
+    Args:
+        corr0to1: (H, W, 2) float32, for each pixel of view 0 its position (x, y) in view 1 in
+            pixels; NaN where there is none.
+        visible0: (H, W) bool, True where the view-0 pixel is visible in view 1.
+        kpts0: (N, 2) float, pixel (x, y) in view 0, pixel centres at integer coordinates.
+
+    Returns:
+        gt1: (N, 2) float64, the ground-truth position in view 1; NaN where not valid.
+        valid: (N,) bool, True where the point lies in [0, W−1] × [0, H−1] and all four
+            neighbouring pixels are finite in ``corr0to1`` and visible in ``visible0``.
+            (A point on the last row/column uses the cell before it, with weight 1 on its own pixel.)
+
+    Raises:
+        ShapeError: mismatched or malformed shapes.
+    """
+    corr, vis, pts = _host(corr0to1), _host(visible0), _host(kpts0)
+    if corr.ndim != 3 or corr.shape[2] != 2 or min(corr.shape[:2]) < 2:
+        raise ShapeError("corr0to1", "(H, W, 2) with H, W >= 2", corr.shape)
+    if vis.shape != corr.shape[:2]:
+        raise ShapeError("visible0", f"(H, W) = {corr.shape[:2]} as corr0to1", vis.shape)
+    if vis.dtype != np.bool_:
+        raise ShapeError("visible0", "dtype bool", vis.dtype)
+    pts = np.asarray(pts, np.float64).reshape(-1, 2) if pts.size == 0 else np.asarray(pts, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ShapeError("kpts0", "(N, 2)", pts.shape)
+    h, w = vis.shape
+    n = pts.shape[0]
+    gt = np.full((n, 2), np.nan)
+    x, y = pts[:, 0], pts[:, 1]
+    inside = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    idx = np.nonzero(inside)[0]
+    if idx.size == 0:
+        return gt, inside
+    xi, yi = x[idx], y[idx]
+    x0 = np.minimum(np.floor(xi).astype(np.int64), w - 2)
+    y0 = np.minimum(np.floor(yi).astype(np.int64), h - 2)
+    fx, fy = (xi - x0)[:, None], (yi - y0)[:, None]
+    c = corr.astype(np.float64)
+    c00, c01 = c[y0, x0], c[y0, x0 + 1]
+    c10, c11 = c[y0 + 1, x0], c[y0 + 1, x0 + 1]
+    ok = vis[y0, x0] & vis[y0, x0 + 1] & vis[y0 + 1, x0] & vis[y0 + 1, x0 + 1]
+    ok &= np.all(np.isfinite(np.concatenate([c00, c01, c10, c11], axis=1)), axis=1)
+    value = (1 - fy) * ((1 - fx) * c00 + fx * c01) + fy * ((1 - fx) * c10 + fx * c11)
+    valid = np.zeros(n, bool)
+    valid[idx] = ok
+    gt[idx[ok]] = value[ok]
+    return gt, valid
+
+
+@dataclass(frozen=True)
+class PckResult:
+    """Match accuracy against dense ground truth.
+
+    Attributes:
+        pck_at: {τ: fraction in [0, 1] of valid matches with EPE < τ px}; 0 when n_valid = 0.
+        n_matches: number of matches scored.
+        n_valid: number with ground truth (see :func:`sample_correspondence`).
+        epe: (N,) float64, end-point error ‖x1 − x̂1‖ in pixels; NaN where not valid.
+        mean_epe: mean EPE over valid matches in pixels; NaN when n_valid = 0.
+    """
+
+    pck_at: dict[float, float]
+    n_matches: int
+    n_valid: int
+    epe: np.ndarray
+    mean_epe: float
+
+
+def pck(kpts0: Any, kpts1: Any, corr0to1: Any, visible0: Any, thresholds: Sequence[float] = (1.0, 3.0, 5.0)) -> PckResult:
+    """PCK@τ of matches (x0 → x1) against the dense ground truth of view 0.
+
+    EPE = ‖x1 − x̂1‖ (unsquared, pixels) with x̂1 = ``corr0to1`` sampled bilinearly at x0
+    (:func:`sample_correspondence`); PCK@τ = #(valid, EPE < τ) / #valid, 0 with no valid match.
+
+    Args:
+        kpts0: (N, 2) float, pixel (x, y) in view 0.
+        kpts1: (N, 2) float, matched pixel (x, y) in view 1.
+        corr0to1: (H, W, 2) float32 view-0 → view-1 map in pixels, NaN where none.
+        visible0: (H, W) bool visibility of view-0 pixels in view 1.
+        thresholds: pixel thresholds τ, each > 0.
+
+    Raises:
+        ShapeError, InvalidValueError: malformed inputs or a threshold ≤ 0.
+    """
+    taus = [float(t) for t in thresholds]
+    if not taus or not all(t > 0 and np.isfinite(t) for t in taus):
+        raise InvalidValueError("thresholds", f"expected finite pixel thresholds > 0, got {list(thresholds)}")
+    k1 = _host(kpts1)
+    k1 = np.asarray(k1, np.float64).reshape(-1, 2) if k1.size == 0 else np.asarray(k1, np.float64)
+    gt, valid = sample_correspondence(corr0to1, visible0, kpts0)
+    if k1.shape != gt.shape:
+        raise ShapeError("kpts1", f"({gt.shape[0]}, 2) as kpts0", k1.shape)
+    valid &= np.all(np.isfinite(k1), axis=1)
+    epe = np.full(gt.shape[0], np.nan)
+    epe[valid] = np.linalg.norm(k1[valid] - gt[valid], axis=1)
+    n_valid = int(valid.sum())
+    good = epe[valid]
+    pck_at = {t: (float(np.mean(good < t)) if n_valid else 0.0) for t in taus}
+    return PckResult(pck_at, int(gt.shape[0]), n_valid, epe, float(good.mean()) if n_valid else float("nan"))
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """SGCV settings (paper section 4.1).
+
+    Attributes:
+        tau: pixel threshold τ of the kept-or-not decision (paper: 5 px).
+        eta: minimum PCK@τ, a fraction in [0, 1] (paper: 0.6).
+        thresholds: pixel thresholds whose PCK is reported with every verdict.
+    """
+
+    tau: float = 5.0
+    eta: float = 0.6
+    thresholds: tuple[float, ...] = (1.0, 3.0, 5.0)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.tau) and self.tau > 0):
+            raise ConfigError(f"verify tau: expected pixels > 0, got {self.tau!r}")
+        if not 0.0 <= float(self.eta) <= 1.0:
+            raise ConfigError(f"verify eta: expected a fraction in [0, 1], got {self.eta!r}")
+        ts = tuple(float(t) for t in self.thresholds)
+        if not ts or not all(np.isfinite(t) and t > 0 for t in ts):
+            raise ConfigError(f"verify thresholds: expected pixel values > 0, got {self.thresholds!r}")
+        object.__setattr__(self, "thresholds", ts)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "VerifyConfig":
+        """Build from a mapping, rejecting unknown keys (ConfigError)."""
+        return config_from_dict(cls, values, "verify")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """SGCV result for one pair.
+
+    Attributes:
+        kept: True when ``pck`` ≥ η.
+        pck: PCK@τ, a fraction in [0, 1].
+        pck_at: {threshold px: PCK fraction} for the config's thresholds.
+        n_matches: matches the matcher returned.
+        n_valid: matches with ground truth.
+        matcher: the matcher's name.
+        mean_epe: mean EPE in pixels over valid matches (NaN when none).
+    """
+
+    kept: bool
+    pck: float
+    pck_at: dict[float, float]
+    n_matches: int
+    n_valid: int
+    matcher: str
+    mean_epe: float = field(default=float("nan"))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready scores for the dataset index (``pck_at`` keys as strings like ``"5"``)."""
+        d = asdict(self)
+        d["pck_at"] = {f"{k:g}": v for k, v in self.pck_at.items()}
+        d["mean_epe"] = None if not np.isfinite(self.mean_epe) else self.mean_epe
+        return d
+
+
+def score_matches(matches: Matches, corr0to1: Any, visible0: Any, matcher_name: str,
+                  config: VerifyConfig | None = None) -> Verdict:
+    """The SGCV verdict for given matches (a matcher already run), see :func:`verify_pair`."""
+    cfg = config or VerifyConfig()
+    taus = tuple(dict.fromkeys(cfg.thresholds + (cfg.tau,)))
+    r = pck(matches.kpts0, matches.kpts1, corr0to1, visible0, thresholds=taus)
+    value = r.pck_at[cfg.tau]
+    return Verdict(
+        kept=bool(value >= cfg.eta),
+        pck=value,
+        pck_at={t: r.pck_at[t] for t in cfg.thresholds},
+        n_matches=r.n_matches,
+        n_valid=r.n_valid,
+        matcher=matcher_name,
+        mean_epe=r.mean_epe,
+    )
+
+
+def verify_pair(image0: Any, image1: Any, corr0to1: Any, visible0: Any, matcher: Matcher,
+                config: VerifyConfig | None = None) -> Verdict:
+    """Run ``matcher`` on a pair and keep it when PCK@τ ≥ η.
+
+    Args:
+        image0: (H, W, 3) uint8 RGB, the source image (view 0).
+        image1: (H1, W1, 3) uint8 RGB, the inpainted novel view (view 1).
+        corr0to1: (H, W, 2) float32, ground-truth position in view 1 of each view-0 pixel, NaN where none.
+        visible0: (H, W) bool, view-0 pixel visible in view 1.
+        matcher: any :class:`~anymatch_warp.pipeline.matchers.Matcher`.
+        config: τ, η and reported thresholds; default paper values.
+
+    Returns:
+        a :class:`Verdict`; a pair without any valid match has PCK 0 and is dropped (unless η = 0).
+    """
+    return score_matches(matcher.match(image0, image1), corr0to1, visible0, matcher.name, config)
+
+
+def verify_batch(images0: Any, images1: Any, corr0to1: Any, visible0: Any, matcher: Matcher,
+                 config: VerifyConfig | None = None) -> list[Verdict]:
+    """:func:`verify_pair` over a batch.
+
+    Args:
+        images0: (B, H, W, 3) uint8 RGB, or one (H, W, 3) image shared by all B views.
+        images1: (B, H1, W1, 3) uint8 RGB.
+        corr0to1: (B, H, W, 2) float32; visible0: (B, H, W) bool (as ``synthesize_views`` returns).
+    """
+    a, b, c, v = _host(images0), _host(images1), _host(corr0to1), _host(visible0)
+    if c.ndim != 4:
+        raise ShapeError("corr0to1", "(B, H, W, 2)", c.shape)
+    n = c.shape[0]
+    if v.ndim != 3 or v.shape[0] != n:
+        raise ShapeError("visible0", f"(B, H, W) with B={n}", v.shape)
+    if b.ndim != 4 or b.shape[0] != n:
+        raise ShapeError("images1", f"(B, H1, W1, 3) with B={n}", b.shape)
+    if a.ndim == 3:
+        a = np.broadcast_to(a, (n,) + a.shape)
+    if a.ndim != 4 or a.shape[0] != n:
+        raise ShapeError("images0", f"(B, H, W, 3) with B={n} or (H, W, 3)", a.shape)
+    return [verify_pair(a[i], b[i], c[i], v[i], matcher, config) for i in range(n)]

@@ -1,0 +1,209 @@
+"""Benchmark of the whole geometric stage: perturb → unproject/transform/project → cull →
+rasterise → resolve (RGB) → source visibility, B views of one S×S image per launch batch.
+
+    python benchmarks/bench_geometry.py                 # B = 1, 16, 64 at 512² on cpu (+ cuda:0)
+    python benchmarks/bench_geometry.py --batches 1 16 64 256 --sizes 256 512 1024 --graph
+    python benchmarks/bench_geometry.py --quick         # a small smoke run
+
+Beside it, a pure-torch implementation of the same job (a point splat with a scatter_reduce
+z-buffer; it leaves cracks where the mesh stretches, which the rasteriser does not) is timed in the
+same run on the same device. Times are medians of repeats after warm-up, taken with device events
+on CUDA. On CUDA the Warp results are checked bit for bit against the CPU's in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from anymatch_warp.kernels import geometry, raster
+from anymatch_warp.pipeline.view import draw_view_params, intrinsics_from_focal, rotation_from_angles
+
+
+def make_inputs(size: int, n_views: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[:size, :size] / size
+    depth_rel = (0.55 + 0.3 * np.sin(5 * x + 1) * np.cos(4 * y) + 0.05 * rng.random((size, size))).astype(np.float32)
+    image = rng.integers(0, 255, (size, size, 3)).astype(np.float32)
+    params = [draw_view_params(rng) for _ in range(n_views)]
+    K = np.stack([intrinsics_from_focal(p.f, size, size) for p in params]).astype(np.float32)
+    T = np.tile(np.eye(4, dtype=np.float32), (n_views, 1, 1))
+    for k, p in enumerate(params):
+        T[k, :3, :3] = rotation_from_angles(p.rotation_deg)
+        T[k, :3, 3] = p.t
+    alpha = np.array([p.alpha for p in params], np.float32)
+    beta = np.array([p.beta for p in params], np.float32)
+    return depth_rel, image, K, T, alpha, beta
+
+
+class WarpStage:
+    """Device buffers allocated once; ``run`` launches the whole stage with no allocation."""
+
+    def __init__(self, device, depth_rel, image, K, T, alpha, beta):
+        d = wp.get_device(device)
+        self.device = d
+        b, s = len(K), depth_rel.shape[0]
+        put = lambda a, dt: wp.array(a, dtype=dt, device=d)  # noqa: E731
+        self.depth_rel, self.image = put(depth_rel, wp.float32), put(image[None], wp.float32)
+        self.K, self.T = put(K, wp.mat33), put(T, wp.mat44)
+        self.alpha, self.beta = put(alpha, wp.float32), put(beta, wp.float32)
+        self.depth0 = wp.empty((b, s, s), dtype=wp.float32, device=d)
+        self.screen = wp.empty((b, s, s), dtype=wp.vec3, device=d)
+        self.cells = wp.empty((b, s - 1, s - 1), dtype=wp.uint8, device=d)
+        self.keys = wp.empty((b, s, s), dtype=wp.uint64, device=d)
+        self.hits = wp.empty((1, 1, 1), dtype=wp.int32, device=d)
+        self.pixels = raster.ResolvedPixels(
+            valid=wp.empty((b, s, s), dtype=wp.uint8, device=d),
+            depth=wp.empty((b, s, s), dtype=wp.float32, device=d),
+            corr=wp.empty((b, s, s), dtype=wp.vec2, device=d),
+            attributes=wp.empty((b, s, s, 3), dtype=wp.float32, device=d),
+        )
+        self.source = (wp.empty((b, s, s), dtype=wp.vec2, device=d), wp.empty((b, s, s), dtype=wp.uint8, device=d))
+        self.graph = None
+
+    def run(self):
+        d = self.device
+        geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)
+        geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)
+        geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)
+        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], device=d, out=self.keys)
+        raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
+        raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
+
+    def capture(self):
+        self.run()  # load modules before capture
+        with wp.ScopedCapture(device=self.device) as capture:
+            self.run()
+        self.graph = capture.graph
+
+    def launch(self):
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self.run()
+
+    def outputs(self):
+        return {
+            "keys": self.keys.numpy(),
+            "image1": self.pixels.attributes.numpy(),
+            "corr1to0": self.pixels.corr.numpy(),
+            "visible0": self.source[1].numpy(),
+        }
+
+
+def torch_stage(depth_rel, image, K, T, alpha, beta, near=1e-3):
+    """The same job in plain torch: perturb, unproject, transform, project, z-buffer splat of the
+    vertices to their nearest pixel (scatter_reduce amin on packed depth|index keys), gather."""
+    b, s = K.shape[0], depth_rel.shape[-1]
+    dev = depth_rel.device
+    d = 1.0 / (alpha[:, None, None] / depth_rel[None] + beta[:, None, None] + 1e-6)
+    y, x = torch.meshgrid(torch.arange(s, device=dev, dtype=torch.float32), torch.arange(s, device=dev, dtype=torch.float32), indexing="ij")
+    fx, cx = K[:, 0, 0, None, None], K[:, 0, 2, None, None]
+    fy, cy = K[:, 1, 1, None, None], K[:, 1, 2, None, None]
+    P = torch.stack([(x - cx) / fx * d, (y - cy) / fy * d, d], -1)
+    P1 = torch.einsum("bij,bhwj->bhwi", T[:, :3, :3], P) + T[:, None, None, :3, 3]
+    z = P1[..., 2]
+    u = fx * P1[..., 0] / z + cx
+    v = fy * P1[..., 1] / z + cy
+    ui, vi = torch.round(u).long(), torch.round(v).long()
+    ok = (z > near) & (ui >= 0) & (ui < s) & (vi >= 0) & (vi < s)
+    pix = (vi * s + ui).clamp(0, s * s - 1) + torch.arange(b, device=dev)[:, None, None] * (s * s)
+    src = torch.arange(s * s, device=dev).view(1, s, s).expand(b, s, s)
+    key = (z.contiguous().view(torch.int32).long() << 32) | src
+    key = torch.where(ok, key, torch.full_like(key, torch.iinfo(torch.int64).max))
+    zbuf = torch.full((b * s * s,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=dev)
+    zbuf.scatter_reduce_(0, pix.flatten(), key.flatten(), reduce="amin")
+    valid = zbuf != torch.iinfo(torch.int64).max
+    win = (zbuf & 0xFFFFFFFF).clamp(max=s * s - 1)
+    image1 = image.view(-1, 3)[win] * valid[:, None]
+    corr = torch.stack([win % s, win // s], -1).float()
+    corr[~valid] = float("nan")
+    visible0 = ok & (zbuf[pix] == key)
+    return image1.view(b, s, s, 3), corr.view(b, s, s, 2), visible0
+
+
+def time_it(fn, device: str, warmup: int, repeat: int) -> float:
+    """Median milliseconds of ``fn`` (device events on CUDA, host clock after sync on CPU)."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    if device.startswith("cuda"):
+        for _ in range(repeat):
+            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            stop.record()
+            torch.cuda.synchronize()
+            samples.append(start.elapsed_time(stop))
+    else:
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn()
+            samples.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(samples)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[512])
+    ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda:0 when present")
+    ap.add_argument("--repeat", type=int, default=None)
+    ap.add_argument("--graph", action="store_true", help="replay a captured CUDA graph (CUDA only)")
+    ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="tiny smoke run: 128², B = 1, 4")
+    args = ap.parse_args()
+    wp.config.quiet = True
+    wp.init()
+    if args.quick:
+        args.batches, args.sizes = [1, 4], [128]
+    devices = args.devices or (["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else []))
+    print(f"# {time.strftime('%Y-%m-%d')}  warp {wp.__version__}  torch {torch.__version__}  {platform.processor() or platform.machine()}")
+    for dev in devices:
+        if dev.startswith("cuda"):
+            print(f"# {dev}: {torch.cuda.get_device_name(int(dev.split(':')[1]) if ':' in dev else 0)}")
+    rows = []
+    for size in args.sizes:
+        for b in args.batches:
+            inputs = make_inputs(size, b)
+            reference = None
+            for dev in devices:
+                cuda = dev.startswith("cuda")
+                repeat = args.repeat or (50 if cuda else 3)
+                stage = WarpStage(dev, *inputs)
+                if cuda and args.graph:
+                    stage.capture()
+                ms = time_it(stage.launch, dev, warmup=3 if cuda else 1, repeat=repeat)
+                check = ""
+                if dev == "cpu" and len(devices) > 1:
+                    reference = stage.outputs()
+                elif cuda and reference is not None:
+                    got = stage.outputs()
+                    same_keys = np.array_equal(got["keys"], reference["keys"])
+                    err = np.nanmax(np.abs(got["corr1to0"] - reference["corr1to0"]))
+                    check = f"keys {'bit-identical' if same_keys else 'DIFFER'} to cpu, max |Δcorr| {err:.1e}"
+                mem = ""
+                if cuda:
+                    n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source))
+                    mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
+                rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
+                if not args.no_torch:
+                    tdev = torch.device(dev)
+                    t_in = [torch.as_tensor(a, device=tdev) for a in inputs]
+                    with torch.no_grad():
+                        ms_t = time_it(lambda: torch_stage(*t_in), dev, warmup=2 if cuda else 1, repeat=repeat)
+                    rows.append(("torch splat", dev, size, b, ms_t, b / ms_t * 1e3, "", ""))
+                del stage
+    print(f"{'impl':<12} {'device':<7} {'size':>5} {'B':>4} {'ms/batch':>10} {'views/s':>10}  notes")
+    for impl, dev, size, b, ms, vps, mem, check in rows:
+        print(f"{impl:<12} {dev:<7} {size:>5} {b:>4} {ms:>10.2f} {vps:>10.1f}  {' '.join(x for x in (mem, check) if x)}")
+
+
+if __name__ == "__main__":
+    main()

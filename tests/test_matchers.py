@@ -1,0 +1,219 @@
+import importlib.util
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+from skimage import data
+
+from anymatch_warp import evaluation as ev
+from anymatch_warp.errors import ConfigError, ModelError, ShapeError
+from anymatch_warp.pipeline import matchers as mm
+
+
+def _astronaut(size=192):
+    return cv2.resize(data.astronaut(), (size, size), interpolation=cv2.INTER_AREA)
+
+
+_H = np.array([[0.98, -0.05, 8.0], [0.04, 1.01, -5.0], [2e-5, -1e-5, 1.0]])
+
+
+def _warped_pair(size=192, H=_H):
+    img0 = _astronaut(size)
+    return img0, cv2.warpPerspective(img0, H, (size, size))
+
+
+def test_matches_and_image_intake():
+    m = mm.Matches(np.zeros((3, 2), np.float64), np.ones((3, 2)), np.ones(3))
+    assert len(m) == 3 and m.kpts0.dtype == np.float32 and m.confidence.dtype == np.float32
+    assert len(mm.Matches([], [], [])) == 0
+    with pytest.raises(ShapeError):
+        mm.Matches(np.zeros((3, 2)), np.zeros((2, 2)), np.ones(3))
+    with pytest.raises(ShapeError):
+        mm.Matches(np.zeros((3, 3)), np.zeros((3, 3)), np.ones(3))
+    with pytest.raises(ShapeError):
+        mm.Matches(np.zeros((3, 2)), np.zeros((3, 2)), np.ones(2))
+    gray = mm.as_rgb_uint8(np.full((4, 5), 7, np.uint8), "image")
+    assert gray.shape == (4, 5, 3) and (gray == 7).all()
+    f = mm.as_rgb_uint8(np.full((4, 5, 3), 0.5, np.float32), "image")
+    assert f.dtype == np.uint8 and (f == 128).all()
+    for bad in (np.zeros((4, 5, 4), np.uint8), np.zeros((1, 5, 3), np.uint8), np.zeros((4, 5, 3), np.int64)):
+        with pytest.raises(ShapeError, match="image"):
+            mm.as_rgb_uint8(bad, "image")
+
+
+@pytest.mark.parametrize("name", ["sift", "dis"])
+def test_classical_matchers_recover_a_homography(name):
+    img0, img1 = _warped_pair()
+    corr, vis = ev.homography_correspondence(_H, (192, 192))
+    m = mm.make_matcher(name).match(img0, img1)
+    assert len(m) > (50 if name == "sift" else 1000)
+    r = ev.pck(m.kpts0, m.kpts1, corr, vis)
+    assert r.pck_at[3.0] > 0.9 and r.pck_at[5.0] > 0.9
+    est = ev.estimate_homography(m.kpts0, m.kpts1)
+    assert ev.corner_error(est, _H, (192, 192)).mean < 2.0
+    assert np.all(np.diff(m.confidence) <= 1e-6)  # best first
+
+
+def test_sift_options():
+    img0, img1 = _warped_pair()
+    loose = mm.SiftMatcher(ratio=0.95, mutual=False).match(img0, img1)
+    strict = mm.SiftMatcher(ratio=0.6, mutual=True).match(img0, img1)
+    assert len(strict) < len(loose)
+    assert np.all(strict.confidence > 0.4 - 1e-6)  # 1 − d1/d2 with d1/d2 < 0.6
+    capped = mm.SiftMatcher(max_keypoints=50).match(img0, img1)
+    assert len(capped) <= 50
+    flat = np.zeros((64, 64, 3), np.uint8)
+    assert len(mm.SiftMatcher().match(flat, flat)) == 0
+    with pytest.raises(ConfigError):
+        mm.SiftMatcher(ratio=1.5)
+
+
+def test_dis_sizes_and_consistency():
+    img0 = _astronaut(160)
+    # image 1 at another size: coordinates come back in its own pixel frame
+    S = np.diag([1.25, 1.25, 1.0])
+    S[:2, 2] = 0.125  # pixel-centre convention: x' = (x + ½)·1.25 − ½
+    H = S @ np.array([[1.0, 0, 4.0], [0, 1.0, -3.0], [0, 0, 1]])
+    img1 = cv2.warpPerspective(img0, H, (200, 200))
+    corr, vis = ev.homography_correspondence(H, (160, 160), (200, 200))
+    m = mm.DisFlowMatcher(grid_step=6).match(img0, img1)
+    r = ev.pck(m.kpts0, m.kpts1, corr, vis)
+    assert r.pck_at[3.0] > 0.9
+    # unrelated images: forward and backward flow disagree, few matches survive
+    noise = np.random.default_rng(0).integers(0, 255, (160, 160, 3), dtype=np.uint8)
+    assert len(mm.DisFlowMatcher(grid_step=6).match(img0, noise)) < 0.5 * len(m)
+    assert len(mm.DisFlowMatcher(max_matches=10).match(img0, img0)) == 10
+    with pytest.raises(ConfigError):
+        mm.DisFlowMatcher(preset="slow")
+
+
+def test_registry():
+    assert isinstance(mm.make_matcher(), mm.DisFlowMatcher)
+    assert mm.make_matcher("sift", ratio=0.7).ratio == 0.7
+    assert isinstance(mm.make_matcher("sift"), mm.Matcher)
+    with pytest.raises(ConfigError, match="unknown name"):
+        mm.make_matcher("superglue")
+    with pytest.raises(ConfigError, match="sift"):
+        mm.make_matcher("sift", ratoi=0.7)
+
+
+# ---- LoFTR -------------------------------------------------------------------------------------
+
+
+def test_loftr_loads_local_weights_and_matches(tmp_path):
+    import torch
+    import kornia.feature
+
+    torch.manual_seed(0)
+    ref = kornia.feature.LoFTR(pretrained=None).eval()
+    path = tmp_path / "loftr.pth"
+    torch.save({"state_dict": ref.state_dict()}, path)
+    # random weights give flat scores: a zero threshold keeps every mutual nearest neighbour
+    matcher = mm.LoftrMatcher(path, match_threshold=0.0, device="cpu")
+    ref.coarse_matching.thr = 0.0
+    for k, v in ref.state_dict().items():
+        assert torch.equal(matcher.model.state_dict()[k], v)
+    # 70 × 90: cropped to 64 × 88 for the network; coordinates shifted by −0.5 into our frame
+    img0 = _astronaut(96)[:70, :90]
+    img1 = np.roll(img0, 2, axis=1)
+    m = matcher.match(img0, img1)
+    g0 = torch.from_numpy(cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)[:64, :88]).float()[None, None] / 255
+    g1 = torch.from_numpy(cv2.cvtColor(img1, cv2.COLOR_RGB2GRAY)[:64, :88]).float()[None, None] / 255
+    with torch.inference_mode():
+        out = ref({"image0": g0, "image1": g1})
+    np.testing.assert_allclose(m.kpts0, out["keypoints0"].numpy() - 0.5, atol=1e-5)
+    np.testing.assert_allclose(m.kpts1, out["keypoints1"].numpy() - 0.5, atol=1e-5)
+    assert len(m) > 5 and m.confidence.shape == (len(m),)
+    assert m.kpts0[:, 0].max() < 88 and m.kpts0[:, 1].max() < 64
+
+
+def test_loftr_weight_errors(tmp_path):
+    import torch
+
+    with pytest.raises(ModelError, match="missing.pth"):
+        mm.LoftrMatcher(tmp_path / "missing.pth", device="cpu")
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"this is not a checkpoint")
+    with pytest.raises(ModelError, match="junk.pth"):
+        mm.LoftrMatcher(junk, device="cpu")
+    wrong = tmp_path / "wrong.pth"
+    torch.save({"conv.weight": torch.zeros(3, 3)}, wrong)
+    with pytest.raises(ModelError, match="wrong.pth.*do not fit"):
+        mm.LoftrMatcher(wrong, device="cpu")
+
+
+# ---- RoMa --------------------------------------------------------------------------------------
+
+
+@pytest.mark.skipif(importlib.util.find_spec("romatch") is not None, reason="romatch is installed here")
+def test_roma_without_romatch_says_what_to_do(tmp_path):
+    with pytest.raises(ModelError, match="pip install romatch") as info:
+        mm.make_matcher("roma", weights=tmp_path / "roma.pth", dinov2_weights=tmp_path / "dino.pth")
+    assert "\n" not in str(info.value)
+
+
+# ---- external command --------------------------------------------------------------------------
+
+_SCRIPT = textwrap.dedent("""
+    import sys
+    import cv2
+    import numpy as np
+    a, b, out, mode = sys.argv[1:5]
+    im0, im1 = cv2.imread(a), cv2.imread(b)
+    assert im0 is not None and im1 is not None
+    k0 = np.array([[1.0, 2.0], [10.0, 5.0], [3.5, 7.25]])
+    k1 = k0 + [float(im1.shape[1] - im0.shape[1]), 0.5]
+    conf = np.array([0.9, 0.5, 0.1])
+    if mode == "fail":
+        sys.stderr.write("matcher exploded\\n")
+        sys.exit(3)
+    if mode == "none":
+        sys.exit(0)
+    if out.endswith(".npz"):
+        np.savez(out, kpts0=k0, kpts1=k1, confidence=conf)
+    elif out.endswith(".npy"):
+        np.save(out, np.c_[k0, k1, conf] if mode != "bad" else np.c_[k0, k1[:, :1]])
+    else:
+        np.savetxt(out, np.c_[k0, k1])
+""")
+
+
+@pytest.fixture
+def script(tmp_path):
+    p = tmp_path / "my matcher.py"  # a space in the path: the template is not run through a shell
+    p.write_text(_SCRIPT)
+    return p
+
+
+@pytest.mark.parametrize("fmt", ["npz", "npy", "txt"])
+def test_command_matcher_formats(script, fmt):
+    cmd = f'{sys.executable} "{script}" {{image0}} {{image1}} {{output}} ok'
+    matcher = mm.make_matcher("command", command=cmd, output_format=fmt, name="mine")
+    img0, img1 = _astronaut(32), _astronaut(40)
+    m = matcher.match(img0, img1)
+    np.testing.assert_allclose(m.kpts0, [[1, 2], [10, 5], [3.5, 7.25]])
+    np.testing.assert_allclose(m.kpts1, m.kpts0 + [8.0, 0.5])
+    expect = [1.0, 1.0, 1.0] if fmt == "txt" else [0.9, 0.5, 0.1]
+    np.testing.assert_allclose(m.confidence, expect, rtol=1e-6)
+    assert matcher.name == "mine"
+
+
+@pytest.mark.parametrize("mode, fmt, message", [("fail", "npz", "status 3.*exploded"),
+                                                ("none", "npz", "no matches file"),
+                                                ("bad", "npy", "x0 y0 x1 y1")])
+def test_command_matcher_errors(script, mode, fmt, message):
+    cmd = f'{sys.executable} "{script}" {{image0}} {{image1}} {{output}} {mode}'
+    matcher = mm.CommandMatcher(cmd, output_format=fmt)
+    with pytest.raises(ModelError, match=message):
+        matcher.match(_astronaut(32), _astronaut(32))
+
+
+def test_command_matcher_config_errors():
+    with pytest.raises(ConfigError, match="output"):
+        mm.CommandMatcher("prog {image0} {image1}")
+    with pytest.raises(ConfigError):
+        mm.CommandMatcher("prog {image0} {image1} {output}", output_format="csv")
+    with pytest.raises(ModelError, match="not found"):
+        mm.CommandMatcher("/nonexistent/prog {image0} {image1} {output}").match(_astronaut(32), _astronaut(32))
