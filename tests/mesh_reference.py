@@ -150,3 +150,30 @@ def fundamental(K0, K1, T):
     R, t = T[:3, :3], T[:3, 3]
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     return np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
+
+
+def source_visibility(winner, screen, depth0, cell_keep, near, rtol):
+    """corr0to1 and visible0 from the given view-1 winners, in float64."""
+    b, h, w, _ = screen.shape
+    h1, w1 = winner.shape[1:]
+    corr = np.full((b, h, w, 2), np.nan)
+    visible = np.zeros((b, h, w), bool)
+    for v in range(b):
+        for y in range(h):
+            for x in range(w):
+                u, vv, z = screen[v, y, x].astype(np.float64)
+                if depth0[v, y, x] <= 0 or z < near:
+                    continue
+                corr[v, y, x] = u, vv
+                cells = cell_keep[v, max(y - 1, 0) : min(y, h - 2) + 1, max(x - 1, 0) : min(x, w - 2) + 1]
+                if not cells.any() or not (-0.5 <= u < w1 - 0.5 and -0.5 <= vv < h1 - 0.5):
+                    continue
+                py, px = int(np.floor(vv + 0.5)), int(np.floor(u + 0.5))
+                tri = winner[v, py, px]
+                if tri < 0:
+                    continue
+                cell, k = divmod(tri, 2)
+                i, j = divmod(cell, w - 1)
+                pts = np.array([screen[v, r, c] for r, c in triangle_corners(i, j, k)], np.float64)
+                visible[v, y, x] = abs(surface_depth(pts, u, vv) - z) <= rtol * z
+    return corr, visible

@@ -151,3 +151,17 @@ def test_launch_functions_reject_bad_shapes(device):
         raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
     with pytest.raises(ShapeError, match="out"):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
+
+
+def test_source_visibility_matches_reference(device, rng):
+    depth, K0, K1, T, size1 = _random_scene(rng)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, device=device)
+    corr, visible = raster.resolve_source_visibility(keys, screen, depth, cells, rtol=1e-2, device=device)
+    k = keys.numpy()
+    winner = np.where(k == raster.EMPTY_KEY, -1, (k & np.uint64(0xFFFFFFFF)).astype(np.int64))
+    want_corr, want_visible = ref.source_visibility(winner, screen.numpy(), depth, cells.numpy(), 1e-3, 1e-2)
+    np.testing.assert_allclose(corr.numpy(), want_corr, atol=1e-4)
+    np.testing.assert_array_equal(visible.numpy().astype(bool), want_visible)
+    assert want_visible.any() and not want_visible.all()

@@ -276,7 +276,7 @@ def resolve_source_visibility_kernel(
     width1 = keys.shape[2]
     if not (drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5):
         return
-    key = keys[view, int(wp.round(s[1])), int(wp.round(s[0]))]
+    key = keys[view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5))]  # nearest pixel, ties up
     if key == _EMPTY:
         return
     corners = decode_triangle(key, width)
