@@ -1,0 +1,507 @@
+"""Event camera: the Warp simulator against a float64 numpy ESIM reference, event images, sources."""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from anymatch_warp.errors import ConfigError, InputError, InvalidValueError, ShapeError
+from anymatch_warp.kernels.events import count_events, simulate_events
+from anymatch_warp.pipeline import events as ev
+
+# ---------------------------------------------------------------------------------------------
+# Reference: ESIM's per-pixel loop in plain Python float64, with Warp's PCG streams re-implemented
+# so the noise paths can be compared too.
+
+_M32 = 0xFFFFFFFF
+
+
+def _pcg(state: int) -> int:
+    b = (state * 747796405 + 2891336453) & _M32
+    c = (((b >> ((b >> 28) + 4)) ^ b) * 277803737) & _M32
+    return ((c >> 22) ^ c) & _M32
+
+
+def _randf(state: int) -> tuple[float, int]:
+    state = _pcg(state)
+    return (state >> 8) / 16777216.0, state
+
+
+def reference_events(L, times, c_pos, c_neg, *, refractory=0.0, sigma_c=0.0, leak_rate=0.0, shot_rate=0.0,
+                     seed=0, mask=None):
+    """Events as a list of (t, y, x, k, p), sorted by (t, y, x, k)."""
+    L = np.asarray(L, np.float32).astype(np.float64)
+    n, height, width = L.shape
+    times = np.asarray(times, np.float64)
+    cp = np.broadcast_to(np.asarray(c_pos, np.float32), (height, width)).astype(np.float64)
+    cn = np.broadcast_to(np.asarray(c_neg, np.float32), (height, width)).astype(np.float64)
+    out = []
+    for y in range(height):
+        for x in range(width):
+            if mask is not None and not mask[y, x]:
+                continue
+            pixel = y * width + x
+            rng_c = _pcg((seed + _pcg(2 * pixel)) & _M32)
+            rng_s = _pcg((seed + _pcg(2 * pixel + 1)) & _M32)
+
+            def level(k):
+                return L[k, y, x] + leak_rate * cp[y, x] * (times[k] - times[0])
+
+            ref, t_last, pixel_events = level(0), None, []
+            for step in range(1, n):
+                l0, l1, t0, t1 = level(step - 1), level(step), times[step - 1], times[step]
+                dl = l1 - l0
+                pol = 1.0 if dl >= 0 else -1.0
+                c = cp[y, x] if dl >= 0 else cn[y, x]
+                if sigma_c > 0:
+                    u1, rng_c = _randf(rng_c)
+                    u2, rng_c = _randf(rng_c)
+                    c = max(0.01, c + sigma_c * math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2))
+                shot = None
+                if shot_rate > 0:
+                    u1, rng_s = _randf(rng_s)
+                    u2, rng_s = _randf(rng_s)
+                    prob = shot_rate * (t1 - t0)
+                    if u1 < prob:
+                        shot = (t0 + u2 * (t1 - t0), 1 if u1 < 0.5 * prob else -1)
+                step_events = []
+                if abs(dl) > 1e-6:
+                    cross = ref + pol * c
+                    while (pol > 0 and l0 < cross <= l1) or (pol < 0 and l1 <= cross < l0):
+                        t = t0 + (cross - l0) * (t1 - t0) / (l1 - l0)
+                        if t_last is None or t - t_last >= refractory:
+                            step_events.append((t, int(pol)))
+                            t_last = t
+                        ref = cross
+                        cross = ref + pol * c
+                if shot is not None:  # before the first crossing that is strictly later
+                    i = bisect.bisect_right([e[0] for e in step_events], shot[0])
+                    step_events.insert(i, shot)
+                pixel_events += step_events
+            out += [(t, y, x, k, p) for k, (t, p) in enumerate(pixel_events)]
+    return sorted(out)
+
+
+def _as_numpy(events):
+    return tuple(a.numpy() for a in events)
+
+
+def _check_against_reference(events, ref, t_atol=1e-12):
+    x, y, t, p = _as_numpy(events)
+    assert len(t) == len(ref)
+    if ref:
+        rt, ry, rx, _, rp = (np.array(c) for c in zip(*ref))
+        np.testing.assert_array_equal(x, rx)
+        np.testing.assert_array_equal(y, ry)
+        np.testing.assert_array_equal(p, rp)
+        np.testing.assert_allclose(t, rt, rtol=0, atol=t_atol)
+
+
+def _random_scene(rng, n=7, height=9, width=11):
+    L = np.cumsum(rng.normal(0, 0.35, (n, height, width)), axis=0).astype(np.float32)
+    times = np.cumsum(rng.uniform(0.002, 0.01, n))
+    return L, times
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulator
+
+
+@pytest.mark.parametrize("refractory", [0.0, 0.004])
+def test_matches_reference(device, rng, refractory):
+    L, times = _random_scene(rng)
+    c_pos, c_neg = rng.uniform(0.05, 0.5, 2)
+    events = simulate_events(L, times, c_pos, c_neg, refractory=refractory, device=device)
+    ref = reference_events(L, times, c_pos, c_neg, refractory=refractory)
+    assert len(ref) > 50
+    _check_against_reference(events, ref)
+    assert events.x.dtype == wp.int32 and events.t.dtype == wp.float64 and events.p.dtype == wp.int8
+
+
+def test_per_pixel_thresholds_and_mask(device, rng):
+    L, times = _random_scene(rng)
+    c_pos = rng.uniform(0.05, 0.5, L.shape[1:]).astype(np.float32)
+    c_neg = rng.uniform(0.05, 0.5, L.shape[1:]).astype(np.float32)
+    mask = rng.random(L.shape[1:]) > 0.3
+    events = simulate_events(L, times, c_pos, c_neg, mask=mask, device=device)
+    _check_against_reference(events, reference_events(L, times, c_pos, c_neg, mask=mask))
+    x, y, _, _ = _as_numpy(events)
+    assert mask[y, x].all()
+
+
+def test_noise_matches_reference(device, rng):
+    L, times = _random_scene(rng)
+    options = dict(sigma_c=0.05, leak_rate=20.0, shot_rate=40.0, seed=1234, refractory=0.001)
+    events = simulate_events(L, times, 0.2, 0.3, device=device, **options)
+    ref = reference_events(L, times, 0.2, 0.3, **options)
+    # Leak adds a product to the signal, which a compiler may fuse (FMA): allow rounding.
+    _check_against_reference(events, ref, t_atol=1e-9)
+    plain = reference_events(L, times, 0.2, 0.3, refractory=0.001)
+    assert len(ref) != len(plain)
+
+
+def test_noise_is_deterministic_and_seeded(device, rng):
+    L, times = _random_scene(rng)
+    options = dict(sigma_c=0.05, leak_rate=5.0, shot_rate=50.0)
+    a = _as_numpy(simulate_events(L, times, 0.2, 0.2, seed=7, device=device, **options))
+    b = _as_numpy(simulate_events(L, times, 0.2, 0.2, seed=7, device=device, **options))
+    c = _as_numpy(simulate_events(L, times, 0.2, 0.2, seed=8, device=device, **options))
+    for u, v in zip(a, b):
+        assert u.tobytes() == v.tobytes()
+    assert len(a[2]) != len(c[2]) or not np.array_equal(a[2], c[2])
+
+
+def test_static_scene_gives_no_events(device, rng):
+    L = np.repeat(rng.normal(size=(1, 6, 5)).astype(np.float32), 5, axis=0)
+    times = np.linspace(0, 0.04, 5)
+    events = simulate_events(L, times, 0.05, 0.05, device=device)
+    assert events.t.shape == (0,)
+    counts = count_events(L, times, 0.05, 0.05, device=device)
+    assert counts.total == 0 and not counts.count.numpy().any() and not counts.last.numpy().any()
+    single = simulate_events(L[:1], times[:1], 0.05, 0.05, device=device)
+    assert single.t.shape == (0,)
+
+
+def test_ramp_gives_floor_of_change_over_threshold(device, rng):
+    n, height, width = 9, 4, 6
+    start = rng.uniform(-3, 0, (height, width))
+    change = rng.uniform(-2.5, 2.5, (height, width))
+    s = np.linspace(0, 1, n)[:, None, None]
+    L = (start + s * change).astype(np.float32)
+    times = np.linspace(0, 0.08, n)
+    c = 0.13
+    events = simulate_events(L, times, c, c, device=device)
+    x, y, t, p = _as_numpy(events)
+    dl = L[-1].astype(np.float64) - L[0]
+    expected = np.floor(np.abs(dl) / c).astype(int)
+    np.testing.assert_array_equal(np.bincount(y * width + x, minlength=height * width).reshape(height, width), expected)
+    np.testing.assert_array_equal(p, np.sign(dl[y, x]))
+    # The k-th event of a pixel is where the ramp has moved by k·C.
+    for yy, xx in [(0, 0), (height - 1, width - 1)]:
+        sel = (y == yy) & (x == xx)
+        k = np.arange(1, sel.sum() + 1)
+        np.testing.assert_allclose(t[sel], k * c / abs(dl[yy, xx]) * times[-1], atol=1e-6 * times[-1])
+
+
+def test_refractory_drop_still_moves_reference(device):
+    # One pixel: 0 → 1 over [0, 1] s crosses 0.25, 0.5, 0.75, 1.0 (C = 0.25). With a 0.3 s
+    # refractory period the events at 0.5 s and 1.0 s are dropped, yet ref reaches 1.0, so the
+    # fall to 0.6 crosses 0.75 once (at 1.625 s). Had the drop left ref at 0.75 (v2e's rule),
+    # the fall would emit nothing.
+    L = np.array([0.0, 1.0, 0.6], np.float32).reshape(3, 1, 1)
+    times = np.array([0.0, 1.0, 2.0])
+    x, y, t, p = _as_numpy(simulate_events(L, times, 0.25, 0.25, refractory=0.3, device=device))
+    np.testing.assert_allclose(t, [0.25, 0.75, 1.0 + 0.25 / (1.0 - np.float32(0.6))], atol=1e-7)
+    np.testing.assert_array_equal(p, [1, 1, -1])
+    none = _as_numpy(simulate_events(L, times, 0.25, 0.25, refractory=0.0, device=device))
+    assert len(none[2]) == 5
+
+
+def test_leak_on_static_scene(device, rng):
+    # Leak raises the signal by rate·C per second: floor(rate·duration) ON events per pixel.
+    L = np.repeat(rng.normal(size=(1, 3, 4)).astype(np.float32), 6, axis=0)
+    times = np.linspace(0, 0.05, 6)
+    counts = count_events(L, times, 0.2, 0.2, leak_rate=130.0, device=device)
+    assert (counts.count.numpy() == math.floor(130.0 * 0.05)).all()
+    assert (counts.last.numpy() == 1).all()
+
+
+def test_order_and_tie_break(device):
+    # Identical signals at every pixel give identical timestamps: order is (t, y, x, k).
+    L = np.tile(np.array([0.0, 0.5, 1.2], np.float32)[:, None, None], (1, 3, 4))
+    times = np.array([0.0, 0.01, 0.02])
+    x, y, t, p = _as_numpy(simulate_events(L, times, 0.3, 0.3, device=device))
+    assert len(t) == 4 * 12
+    order = np.lexsort((x, y, t))
+    np.testing.assert_array_equal(order, np.arange(len(t)))
+    assert np.all(np.diff(t) >= 0)
+
+
+def test_counts_match_the_list(device, rng):
+    L, times = _random_scene(rng, height=8, width=10)
+    options = dict(refractory=0.002, shot_rate=30.0, seed=3)
+    counts = count_events(L, times, 0.15, 0.25, device=device, **options)
+    x, y, t, p = _as_numpy(simulate_events(L, times, 0.15, 0.25, device=device, **options))
+    pix = y * 10 + x
+    assert counts.total == len(t)
+    np.testing.assert_array_equal(counts.count.numpy().ravel(), np.bincount(pix, minlength=80))
+    np.testing.assert_array_equal(counts.net.numpy().ravel(), np.bincount(pix, weights=p, minlength=80))
+    last = np.zeros(80, np.int8)
+    last[pix] = p  # numpy assigns in order: the last event of each pixel wins
+    np.testing.assert_array_equal(counts.last.numpy().ravel(), last)
+    out = wp.zeros((8, 10), dtype=wp.int32, device=device)
+    again = count_events(L, times, 0.15, 0.25, device=device, out_count=out, **options)
+    assert again.count is out and np.array_equal(out.numpy(), counts.count.numpy())
+
+
+def test_torch_input(device, rng):
+    L, times = _random_scene(rng)
+    tdev = wp.device_to_torch(device)
+    events = simulate_events(torch.from_numpy(L).to(tdev), torch.from_numpy(times).to(tdev), 0.2, 0.2)
+    assert str(events.t.device) == str(wp.get_device(device))
+    _check_against_reference(events, reference_events(L, times, 0.2, 0.2))
+
+
+def test_bad_input(device, rng):
+    L, times = _random_scene(rng)
+    with pytest.raises(ShapeError, match="times"):
+        simulate_events(L, times[:-1], 0.2, 0.2, device=device)
+    with pytest.raises(ShapeError, match="log_frames"):
+        simulate_events(L[0], times, 0.2, 0.2, device=device)
+    with pytest.raises(InvalidValueError, match="times"):
+        simulate_events(L, times[::-1].copy(), 0.2, 0.2, device=device)
+    bad = L.copy()
+    bad[3, 2, 1] = np.nan
+    with pytest.raises(InvalidValueError, match="log_frames"):
+        simulate_events(bad, times, 0.2, 0.2, device=device)
+    bad[3, 2, 1] = np.inf
+    with pytest.raises(InvalidValueError, match="log_frames"):
+        count_events(bad, times, 0.2, 0.2, device=device)
+    bad[3, 2, 1] = 1e30  # finite, but the crossing loop would not end
+    with pytest.raises(InvalidValueError, match="log_frames"):
+        count_events(bad, times, 0.2, 0.2, device=device)
+    with pytest.raises(InvalidValueError, match="leak"):
+        count_events(L, times, 0.2, 0.2, leak_rate=1e8, device=device)
+    with pytest.raises(InvalidValueError, match="c_pos"):
+        simulate_events(L, times, 0.0, 0.2, device=device)
+    c = np.full(L.shape[1:], 0.2, np.float32)
+    c[0, 0] = 0.001
+    with pytest.raises(InvalidValueError, match="c_neg"):
+        simulate_events(L, times, 0.2, c, device=device)
+    with pytest.raises(ShapeError, match="c_pos"):
+        simulate_events(L, times, c[:-1], 0.2, device=device)
+    with pytest.raises(ShapeError, match="mask"):
+        simulate_events(L, times, 0.2, 0.2, mask=np.ones((2, 2), bool), device=device)
+    for name in ("refractory", "sigma_c", "leak_rate", "shot_rate"):
+        with pytest.raises(InvalidValueError, match=name):
+            simulate_events(L, times, 0.2, 0.2, device=device, **{name: -1.0})
+    with pytest.raises(InvalidValueError, match="seed"):
+        simulate_events(L, times, 0.2, 0.2, seed=-1, device=device)
+    with pytest.raises(ShapeError, match="out_last"):
+        count_events(L, times, 0.2, 0.2, device=device, out_last=wp.zeros(L.shape[1:], dtype=wp.int32, device=device))
+
+
+# ---------------------------------------------------------------------------------------------
+# Event images
+
+
+def test_polarity_frame():
+    last = np.array([[0, 1], [-1, 1]], np.int8)
+    img = ev.polarity_frame(last)
+    assert img.dtype == np.uint8 and img.shape == (2, 2, 3)
+    np.testing.assert_array_equal(img[0, 0], [255, 255, 255])
+    np.testing.assert_array_equal(img[0, 1], [0, 0, 255])
+    np.testing.assert_array_equal(img[1, 0], [255, 0, 0])
+    with pytest.raises(ShapeError):
+        ev.polarity_frame(np.zeros((2, 2), np.float32))
+
+
+def _dsec_voxel_grid(x, y, p, t, bins, height, width, normalize):
+    """DSEC's VoxelGrid.convert, line by line in float64 numpy (pol in {0, 1} there)."""
+    grid = np.zeros(bins * height * width)
+    x, y, t = (np.asarray(a, np.float64) for a in (x, y, t))
+    pol = (np.asarray(p) > 0).astype(np.float64)
+    t_norm = (bins - 1) * (t - t[0]) / (t[-1] - t[0])
+    x0, y0, t0 = x.astype(int), y.astype(int), t_norm.astype(int)
+    value = 2 * pol - 1
+    for xlim in (x0, x0 + 1):
+        for ylim in (y0, y0 + 1):
+            for tlim in (t0, t0 + 1):
+                m = (xlim < width) & (xlim >= 0) & (ylim < height) & (ylim >= 0) & (tlim >= 0) & (tlim < bins)
+                w = value * (1 - np.abs(xlim - x)) * (1 - np.abs(ylim - y)) * (1 - np.abs(tlim - t_norm))
+                np.add.at(grid, (height * width * tlim + width * ylim + xlim)[m], w[m])
+    if normalize:
+        nz = grid != 0
+        mean, std = grid[nz].mean(), grid[nz].std(ddof=1)
+        grid[nz] = (grid[nz] - mean) / std if std > 0 else grid[nz] - mean
+    return grid.reshape(bins, height, width)
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_voxel_grid_matches_dsec(rng, normalize):
+    n, height, width, bins = 300, 5, 7, 4
+    t = np.sort(rng.uniform(0.1, 0.3, n))
+    stream = ev.EventStream(
+        rng.integers(0, width, n).astype(np.int32), rng.integers(0, height, n).astype(np.int32), t,
+        rng.choice([-1, 1], n).astype(np.int8), height, width,
+    )
+    grid = ev.voxel_grid(stream, bins, normalize=normalize)
+    assert grid.shape == (bins, height, width) and grid.dtype == np.float32
+    ref = _dsec_voxel_grid(stream.x, stream.y, stream.p, t, bins, height, width, normalize)
+    np.testing.assert_allclose(grid, ref, atol=1e-5)
+
+
+def test_voxel_grid_hand_case():
+    # Two events at one pixel: +1 at the window start (bin 0), −1 at 3/4 of it (τ = 1.5 of 3 bins).
+    stream = ev.EventStream(np.array([1, 1], np.int32), np.array([0, 0], np.int32), np.array([0.0, 0.75]),
+                            np.array([1, -1], np.int8), 2, 3)
+    grid = ev.voxel_grid(stream, 3, normalize=False, t_range=(0.0, 1.0))
+    expected = np.zeros((3, 2, 3))
+    expected[0, 0, 1] = 1.0
+    expected[1, 0, 1] = -0.5
+    expected[2, 0, 1] = -0.5
+    np.testing.assert_allclose(grid, expected)
+    empty = ev.EventStream(*(np.zeros(0, d) for d in (np.int32, np.int32, np.float64, np.int8)), 2, 3)
+    assert not ev.voxel_grid(empty, 2).any()
+    one_time = ev.EventStream(np.array([0], np.int32), np.array([0], np.int32), np.array([0.5]), np.array([1], np.int8), 1, 1)
+    np.testing.assert_array_equal(ev.voxel_grid(one_time, 2, normalize=False), [[[1.0]], [[0.0]]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Intensity and frame sources
+
+
+def test_linear_luminance(rng):
+    image = rng.integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    c = image / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    expected = lin @ np.array([0.2126, 0.7152, 0.0722])
+    y = ev.linear_luminance(image, device="cpu")
+    np.testing.assert_allclose(y.numpy(), expected, atol=1e-6)
+    np.testing.assert_allclose(ev.log_luminance(y, 1e-3).numpy(), np.log(expected + 1e-3), atol=1e-5)
+    with pytest.raises(ShapeError):
+        ev.linear_luminance(image[..., 0], device="cpu")
+    with pytest.raises(InvalidValueError):
+        ev.linear_luminance(np.full((2, 2, 3), 2.0, np.float32), device="cpu")
+
+
+def test_homography_from_corners(rng):
+    src = np.array([[0, 0], [9, 0], [9, 7], [0, 7]], np.float64)
+    dst = src + rng.uniform(-2, 2, (4, 2))
+    H = ev.homography_from_corners(src, dst)
+    proj = np.c_[src, np.ones(4)] @ H.T
+    np.testing.assert_allclose(proj[:, :2] / proj[:, 2:], dst, atol=1e-9)
+
+
+def test_warp_bilinear_against_numpy(rng):
+    img = rng.random((6, 8)).astype(np.float32)
+    H = np.array([[1.0, 0.02, 0.3], [-0.01, 1.0, -0.45], [1e-3, 0.0, 1.0]])
+    frames, inside = ev.warp_bilinear(torch.from_numpy(img), np.stack([np.eye(3), H]))
+    np.testing.assert_array_equal(frames[0].numpy(), img)
+    assert inside[0].all()
+    inv = np.linalg.inv(H)
+    for yy in range(6):
+        for xx in range(8):
+            sx, sy, w = inv @ [xx, yy, 1.0]
+            sx, sy = sx / w, sy / w
+            ok = 0 <= sx <= 7 and 0 <= sy <= 5
+            assert bool(inside[1, yy, xx]) == ok
+            if ok:
+                x0, y0 = min(int(sx), 6), min(int(sy), 4)
+                ax, ay = sx - x0, sy - y0
+                v = (1 - ay) * ((1 - ax) * img[y0, x0] + ax * img[y0, x0 + 1]) + ay * (
+                    (1 - ax) * img[y0 + 1, x0] + ax * img[y0 + 1, x0 + 1])
+                assert abs(float(frames[1, yy, xx]) - v) < 1e-6
+
+
+def _texture(rng, size=24):
+    return rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+
+
+def test_homography_identity_path_gives_no_events(rng):
+    cfg = ev.EventConfig(max_corner_shift=0.0, steps=4)
+    sample = ev.make_events(_texture(rng), rng, cfg, device="cpu")
+    assert len(sample.stream) == 0 and sample.mask.all() and not sample.last.any()
+
+
+def test_homography_source_events(rng):
+    cfg = ev.EventConfig(steps=6, max_corner_shift=2.0)
+    image = _texture(rng)
+    a = ev.make_events(image, np.random.default_rng(5), cfg, device="cpu")
+    b = ev.make_events(image, np.random.default_rng(5), cfg, device="cpu")
+    assert len(a.stream) > 100
+    assert a.stream.t.tobytes() == b.stream.t.tobytes() and a.stream.x.tobytes() == b.stream.x.tobytes()
+    assert 0.05 <= a.params["threshold"] <= 0.5
+    assert a.mask[a.stream.y, a.stream.x].all() and not a.mask.all()
+    assert a.stream.t.min() >= 0 and a.stream.t.max() <= cfg.duration
+    frame = ev.polarity_frame(a.last)
+    assert (frame[a.last == 0] == 255).all()
+
+
+def _plane_with_box(size=24):
+    depth = np.full((size, size), 4.0, np.float32)
+    depth[8:16, 8:16] = 2.0  # a box in front: its edges are culled cells
+    K = np.array([[20.0, 0, size / 2 - 0.5], [0, 20.0, size / 2 - 0.5], [0, 0, 1]])
+    return depth, K
+
+
+def test_mesh_source(rng):
+    depth, K = _plane_with_box()
+    image = _texture(rng)
+    still = ev.EventConfig(source="mesh", steps=3, max_rotation_deg=0.0, max_translation=0.0)
+    none = ev.make_events(image, rng, still, depth0=depth, K0=K, device="cpu")
+    assert len(none.stream) == 0
+    assert none.mask.all()  # at the identity every pixel centre is a vertex of an unculled cell
+    cfg = ev.EventConfig(source="mesh", steps=5, max_rotation_deg=1.0, max_translation=0.05)
+    lum = ev.linear_luminance(image, device="cpu")
+    frames = ev.mesh_frames(lum, depth, K, np.random.default_rng(1), cfg)
+    m = frames.mask.numpy()
+    assert not m.all() and m.mean() > 0.5  # disocclusions at the box edges (and the border) are masked
+    np.testing.assert_allclose(frames.log_frames[0].numpy()[m], ev.log_luminance(lum, cfg.log_eps).numpy()[m], atol=1e-5)
+    sample = ev.make_events(image, np.random.default_rng(1), cfg, depth0=depth, K0=K, device="cpu")
+    assert len(sample.stream) > 50
+    np.testing.assert_array_equal(sample.mask, m)
+    assert sample.mask[sample.stream.y, sample.stream.x].all()
+    with pytest.raises(InvalidValueError, match="depth0"):
+        ev.make_events(image, rng, cfg, device="cpu")
+
+
+def test_per_pixel_thresholds(rng):
+    cfg = ev.EventConfig(threshold_sigma=0.03)
+    th = ev.draw_thresholds(rng, (5, 6), cfg)
+    assert th.c_pos.shape == (5, 6) and th.c_pos.dtype == np.float32
+    assert (th.c_pos >= 0.01).all() and not np.array_equal(th.c_pos, th.c_neg)
+    assert abs(th.c_pos.mean() - th.c) < 0.03
+    flat = ev.draw_thresholds(rng, (5, 6))
+    assert flat.c_pos == flat.c_neg == flat.c and 0.05 <= flat.c <= 0.5
+
+
+def test_batch_matches_single(rng):
+    images = np.stack([_texture(rng), _texture(rng)])
+    cfg = ev.EventConfig(steps=3)
+    batch = ev.make_events_batch(images, [np.random.default_rng(s) for s in (1, 2)], cfg, device="cpu")
+    single = ev.make_events(images[1], np.random.default_rng(2), cfg, device="cpu")
+    assert batch[1].stream.t.tobytes() == single.stream.t.tobytes()
+    with pytest.raises(ShapeError):
+        ev.make_events_batch(images, [rng], cfg, device="cpu")
+
+
+def test_config():
+    assert ev.EventConfig.from_dict({"steps": 4, "threshold_range": [0.1, 0.2]}).threshold_range == (0.1, 0.2)
+    with pytest.raises(ConfigError, match="unknown"):
+        ev.EventConfig.from_dict({"stepz": 4})
+    for bad in ({"steps": 0}, {"source": "video"}, {"threshold_range": (0.3, 0.1)}, {"duration": 0.0},
+                {"refractory": -1.0}, {"voxel_bins": 0}):
+        with pytest.raises(ConfigError):
+            ev.EventConfig(**bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# Raw stream files
+
+
+def test_npz_round_trip(tmp_path, rng):
+    cfg = ev.EventConfig(steps=4, threshold_sigma=0.02, shot_rate=10.0)
+    sample = ev.make_events(_texture(rng), rng, cfg, device="cpu")
+    path = tmp_path / "events.npz"
+    ev.save_events(path, sample.stream, sample.params)
+    stream, params = ev.load_events(path)
+    for name in ("x", "y", "t", "p"):
+        a, b = getattr(stream, name), getattr(sample.stream, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    assert (stream.height, stream.width) == (24, 24)
+    np.testing.assert_array_equal(params["c_pos"], sample.thresholds.c_pos)
+    assert params["seed"] == sample.params["seed"] and params["config"]["shot_rate"] == 10.0
+    assert not list(tmp_path.glob("*.tmp"))
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(InputError, match="broken"):
+        ev.load_events(broken)
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(InputError, match="missing"):
+        ev.load_events(tmp_path / "other.npz")
