@@ -1,0 +1,754 @@
+"""The render job: INPUT (photos, RGB-D, or ``demo:N``) → a verified multi-modal matching dataset.
+
+Per source image (the work unit), in this order:
+
+1. sources: decode, EXIF, resize + centre crop to S×S (``sources.load_batch``), or a demo scene.
+2. depth: relative depth D_r in (0, 1] (``depth.estimate_depth``; demo scenes: their exact depth).
+3. views: ``pairs_per_image`` random views in one batched launch (``view.sample_views``).
+4. overlap filter: pairs with overlap0 or overlap1 outside [overlap_min, overlap_max] are discarded.
+5. inpaint: the holes of view 1, dilated by ``hole_margin`` (``inpaint.inpaint``).
+6. modalities of view 0: IR (once per image), depth and normal images (per view: the perturbed
+   depth and K differ), events (once per image, homography source; per view for ``mesh``).
+7. SGCV: the classical matcher on (image0, inpainted image1), PCK@τ ≥ η keeps the pair.
+8. writer: atomic per-pair folders + manifest rows (``writer.DatasetWriter``).
+
+Randomness: every image draws from its own generator ``default_rng([seed, stable_hash(key)])``
+in a fixed order (view parameters, then events, then inpainting seeds), so the dataset does not
+depend on batch size, worker count or order. Decoding runs ahead in a thread pool and steps 5–8
+of each image run in the pool too (OpenCV and file writes release the GIL), overlapping with
+the next image's Warp work.
+
+Ground truth as written: ``valid1`` is the rendered mask minus the inpainted (dilated) holes;
+``corr1to0`` is NaN and ``depth1`` is 0 outside ``valid1``; ``visible0`` is cleared where the
+view-0 pixel lands on an inpainted view-1 pixel. The renderer's geometric overlaps are written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import platform
+import re
+import threading
+import time
+import traceback
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import numpy as np
+
+from anymatch_warp.errors import AnymatchError, ConfigError, InputError, InvalidValueError, ModelError
+from anymatch_warp.pipeline.backends import config_from_dict, device_name, one_line_reason
+from anymatch_warp.pipeline.writer import FORMAT_VERSION, DatasetWriter, PairFiles
+
+MODALITIES = ("ir", "depth", "normal", "event")
+DIFFICULTIES = ("easy", "paper", "hard")
+STAGES = ("decode", "depth", "views", "inpaint", "modalities", "verify", "write")
+
+# Options that do not change a single written byte: a rerun may change them freely.
+RUN_ONLY_OPTIONS = ("batch_size", "workers", "device", "overwrite", "verbose")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Every option of ``anymatch-warp render`` (the CLI flags and config-file keys mirror these).
+
+    Attributes:
+        size: S, side of the square images, pixels.
+        pairs_per_image: novel views (pairs) drawn per source image.
+        difficulty: ``easy`` / ``paper`` / ``hard`` scale the rotation and translation ranges by
+            0.5 / 1 / 1.5 (``view.DIFFICULTY_SCALE``).
+        overlap_min, overlap_max: keep pairs whose overlap0 and overlap1 both lie in this range.
+        focal_range: f in units of S (paper: 0.58–0.88).
+        alpha_range, beta_range: the depth perturbation of eq. 1 (paper: 0.5–2, 0–0.3).
+        rotation_range: range of each rotation angle about x, y, z, degrees (paper: ±7.5).
+        txy_range, tz_range: translation ranges in perturbed-depth units (paper: ±0.3, ±0.5).
+        depth_backend: ``auto`` (files beside the photos, else ``depth_model``), ``file``,
+            ``onnx`` or ``moge``.
+        depth_model: local depth model (``.onnx`` network, or a MoGe ``.pt`` checkpoint).
+        depth_output: what the ONNX model predicts, ``disparity`` or ``depth``.
+        depth_input_size: ONNX model input side (multiple of 14).
+        png_depth_scale: depth units per step of 16-bit PNG depth files.
+        max_pixels: photos with more pixels are refused before decoding (decompression bombs).
+        inpaint: ``opencv`` (Telea), ``lama`` (ONNX) or ``sd2`` (diffusers directory).
+        inpaint_weights: local LaMa file / SD2 directory.
+        hole_margin: holes dilated by this many pixels before inpainting.
+        modalities: subset of ``ir``, ``depth``, ``normal``, ``event``.
+        event_source: ``homography`` (2D motion, the paper's) or ``mesh`` (3D motion).
+        verify: run SGCV.
+        matcher: ``dis`` (default, classical), ``sift``, ``loftr``, ``roma``.
+        matcher_weights: local weights for ``loftr`` / ``roma``.
+        matcher_options: extra keyword options of the matcher (config file only).
+        tau, eta: SGCV threshold in pixels and minimum PCK@τ.
+        write_rejected: write SGCV-rejected pairs to OUT/rejected/.
+        device: ``auto``, ``cpu`` or ``cuda:N``.
+        batch_size: source images decoded and depth-estimated together.
+        workers: threads for decoding, inpainting, verification and writing.
+        seed: run seed.
+    """
+
+    size: int = 512
+    pairs_per_image: int = 4
+    difficulty: str = "paper"
+    overlap_min: float = 0.0
+    overlap_max: float = 1.0
+    focal_range: tuple[float, float] = (0.58, 0.88)
+    alpha_range: tuple[float, float] = (0.5, 2.0)
+    beta_range: tuple[float, float] = (0.0, 0.3)
+    rotation_range: tuple[float, float] = (-7.5, 7.5)
+    txy_range: tuple[float, float] = (-0.3, 0.3)
+    tz_range: tuple[float, float] = (-0.5, 0.5)
+    depth_backend: str = "auto"
+    depth_model: str | None = None
+    depth_output: str = "disparity"
+    depth_input_size: int = 518
+    png_depth_scale: float = 0.001
+    max_pixels: int = 100_000_000
+    inpaint: str = "opencv"
+    inpaint_weights: str | None = None
+    hole_margin: int = 2
+    modalities: tuple[str, ...] = MODALITIES
+    event_source: str = "homography"
+    verify: bool = True
+    matcher: str = "dis"
+    matcher_weights: str | None = None
+    matcher_options: Mapping[str, Any] = field(default_factory=dict)
+    tau: float = 5.0
+    eta: float = 0.6
+    write_rejected: bool = False
+    device: str = "auto"
+    batch_size: int = 4
+    workers: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("size", "pairs_per_image", "batch_size", "workers", "max_pixels"):
+            if not isinstance(getattr(self, name), (int, np.integer)) or getattr(self, name) < 1:
+                raise ConfigError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
+        if self.size < 16:
+            raise ConfigError(f"size: expected >= 16 pixels, got {self.size}")
+        if self.difficulty not in DIFFICULTIES:
+            raise ConfigError(f"difficulty: expected one of {list(DIFFICULTIES)}, got {self.difficulty!r}")
+        if not 0.0 <= self.overlap_min <= self.overlap_max <= 1.0:
+            raise ConfigError(f"overlap_min/overlap_max: expected 0 <= min <= max <= 1, got {self.overlap_min}, {self.overlap_max}")
+        mods = tuple(self.modalities)
+        bad = [m for m in mods if m not in MODALITIES]
+        if bad:
+            raise ConfigError(f"modalities: unknown {bad}; known: {list(MODALITIES)}")
+        object.__setattr__(self, "modalities", tuple(m for m in MODALITIES if m in mods))  # canonical order
+        if self.depth_backend not in ("auto", "file", "onnx", "moge"):
+            raise ConfigError(f"depth_backend: expected auto, file, onnx or moge, got {self.depth_backend!r}")
+        if self.depth_backend in ("onnx", "moge") and not self.depth_model:
+            raise ConfigError(f"depth_backend {self.depth_backend!r} needs depth_model (a local model file)")
+        if self.event_source not in ("homography", "mesh"):
+            raise ConfigError(f"event_source: expected homography or mesh, got {self.event_source!r}")
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ConfigError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.matcher_options, Mapping):
+            raise ConfigError(f"matcher_options: expected a mapping, got {self.matcher_options!r}")
+        for name in ("focal_range", "alpha_range", "beta_range", "rotation_range", "txy_range", "tz_range"):
+            value = getattr(self, name)
+            if len(tuple(value)) != 2:
+                raise ConfigError(f"{name}: expected two numbers (low, high), got {value!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        # Stage configs validate their own values now, not in the middle of a run.
+        self.view_ranges(), self.inpaint_config(), self.verify_config()
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "RenderConfig":
+        """Build from a mapping (a config file); keys may use ``-`` or ``_``; unknown keys are a ConfigError."""
+        norm = {str(k).replace("-", "_"): v for k, v in values.items()}
+        if isinstance(norm.get("modalities"), str):
+            norm["modalities"] = parse_modalities(norm["modalities"])
+        return config_from_dict(cls, norm, "config")
+
+    def output_options(self) -> dict:
+        """The options that shape the output (compared between runs into one OUT)."""
+        return {k: v for k, v in asdict(self).items() if k not in RUN_ONLY_OPTIONS}
+
+    def view_ranges(self):
+        from anymatch_warp.pipeline.view import DIFFICULTY_SCALE, ViewRanges
+
+        return ViewRanges(
+            f=self.focal_range, alpha=self.alpha_range, beta=self.beta_range,
+            rotation_deg=(self.rotation_range,) * 3, t=(self.txy_range, self.txy_range, self.tz_range),
+        ).scaled(DIFFICULTY_SCALE[self.difficulty])
+
+    def inpaint_config(self):
+        from anymatch_warp.pipeline.inpaint import InpaintConfig
+
+        return InpaintConfig(backend=self.inpaint, dilate=self.hole_margin, weights=self.inpaint_weights, device=self.device)
+
+    def verify_config(self):
+        from anymatch_warp.pipeline.verify import VerifyConfig
+
+        return VerifyConfig(tau=self.tau, eta=self.eta)
+
+
+def parse_modalities(text: str) -> tuple[str, ...]:
+    """``"ir,depth"`` → ("ir", "depth"); ``""``/``"none"`` → (); ``"all"`` → every modality."""
+    text = text.strip().lower()
+    if text in ("", "none"):
+        return ()
+    if text == "all":
+        return MODALITIES
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def stable_hash(text: str) -> int:
+    """A 64-bit integer from a string, the same on every machine and Python run (not ``hash``)."""
+    return int.from_bytes(hashlib.sha256(text.encode("utf-8")).digest()[:8], "little")
+
+
+def sample_rng(seed: int, key: str) -> np.random.Generator:
+    """The generator of sample ``key``: ``default_rng([seed, stable_hash(key)])``."""
+    return np.random.default_rng([int(seed), stable_hash(key)])
+
+
+def pair_id(key: str, view: int) -> str:
+    """Folder-safe pair id: the sample key made safe, a short hash of the key, the view index."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", key.replace("/", "__")).strip("._") or "sample"
+    return f"{safe[:80]}-{stable_hash(key) & 0xFFFFFFFF:08x}-{view:02d}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+@dataclass
+class WorkItem:
+    """One source image to process: ``key`` (stable id), ``source`` (path or demo name)."""
+
+    key: str
+    source: str
+    item: Any = None  # sources.SourceItem for files
+    demo_index: int | None = None
+
+
+@dataclass
+class Prepared:
+    """A decoded, preprocessed image with its depth (before the depth stage for files).
+
+    image: (S, S, 3) uint8 RGB; file_depth: (S, S) float32 depth from file (file units, 0 = no
+    value) or None; depth_rel: (S, S) float32 D_r when already known (demo), else None.
+    info: source details for meta.json.
+    """
+
+    work: WorkItem
+    image: np.ndarray
+    file_depth: np.ndarray | None = None
+    depth_rel: np.ndarray | None = None
+    depth_backend: str | None = None
+    info: dict = field(default_factory=dict)
+
+
+class NoDepthSource(ConfigError):
+    """A folder of plain photos and no depth backend: the run cannot start."""
+
+
+def discover(input_spec: str, config: RenderConfig) -> tuple[list[WorkItem], list[InputError], str]:
+    """Find the work items of INPUT.
+
+    Returns:
+        (items, failures, depth_mode) with depth_mode ``"demo"``, ``"file"`` or ``"model"``.
+
+    Raises:
+        InputError: INPUT does not exist. NoDepthSource: plain photos, no depth model.
+    """
+    from anymatch_warp.pipeline.demo import demo_keys, parse_demo
+    from anymatch_warp.pipeline.sources import DEPTH_SUFFIXES, find_inputs
+
+    n_demo = parse_demo(input_spec)
+    if n_demo is not None:
+        return [WorkItem(k, f"demo:{k.split('/')[-1]}", demo_index=i) for i, k in enumerate(demo_keys(n_demo))], [], "demo"
+    use_model = config.depth_backend in ("onnx", "moge") or (config.depth_backend == "auto" and config.depth_model)
+    if use_model:
+        found, failures = find_inputs(input_spec, rgbd=False)
+        mode = "model"
+    else:
+        probe, _ = find_inputs(input_spec, rgbd=False)
+        if probe and not any(it.depth_path is not None for it in probe) and config.depth_backend == "auto":
+            names = "|".join(s.lstrip(".") for s in DEPTH_SUFFIXES)
+            raise NoDepthSource(
+                f"{input_spec}: photos without depth and no depth model; give --depth-model PATH "
+                f"(a local ONNX depth network or MoGe checkpoint), or put depth files beside the images (NAME.depth.{names})"
+            )
+        found, failures = find_inputs(input_spec, rgbd=True)
+        mode = "file"
+    items = [WorkItem(it.key, str(it.image_path), item=it) for it in found]
+    return items, failures, mode
+
+
+def prepare(work: WorkItem, config: RenderConfig, *, device: str) -> Prepared:
+    """Decode and preprocess one item (thread-safe; runs in the pool). Raises InputError."""
+    if work.demo_index is not None:
+        from anymatch_warp.pipeline.demo import render_demo_scene
+        from anymatch_warp.pipeline.depth import normalise_depth
+
+        scene = render_demo_scene(work.demo_index, config.size, device=device)
+        depth_rel, scale = normalise_depth(scene.depth[None])
+        return Prepared(work, scene.image, depth_rel=depth_rel[0], depth_backend="demo-exact",
+                        info={"depth_scale": float(scale[0]), "K_scene": scene.K})
+    from anymatch_warp.pipeline.sources import SourceConfig, load_batch
+
+    batch, failures = load_batch([work.item], SourceConfig(size=config.size, rgbd=work.item.depth_path is not None,
+                                                           png_depth_scale=config.png_depth_scale,
+                                                           max_pixels=config.max_pixels))
+    if batch is None:
+        raise failures[0]
+    info = {"crop_transform": batch.crop_transforms[0], "original_size": batch.original_sizes[0]}
+    if work.item.depth_path is not None:
+        info["depth_file"] = str(work.item.depth_path)
+    return Prepared(work, batch.images[0], file_depth=None if batch.depths is None else batch.depths[0], info=info)
+
+
+# ---------------------------------------------------------------------------------------------
+# Backends
+
+
+@dataclass
+class Backends:
+    """Every stage's loaded backend (loaded once per run) and their names for metadata."""
+
+    depth: Any
+    inpainter: Any
+    matcher: Any
+    normal: Any
+    infrared: Any
+    names: dict[str, str | None]
+
+
+def load_backends(config: RenderConfig, depth_mode: str) -> Backends:
+    """Load every backend the config names (ModelError / ConfigError on a bad one)."""
+    from anymatch_warp.pipeline.depth import DepthConfig, make_depth_backend
+    from anymatch_warp.pipeline.inpaint import make_inpainter
+    from anymatch_warp.pipeline.matchers import make_matcher
+    from anymatch_warp.pipeline.modalities import (
+        DepthImageConfig, InfraredConfig, NormalImageConfig, load_infrared_backend, load_normal_backend,
+    )
+
+    depth = None
+    if depth_mode == "file":
+        depth = make_depth_backend(DepthConfig(backend="file"))
+    elif depth_mode == "model":
+        backend = config.depth_backend
+        if backend == "auto":
+            backend = "onnx" if Path(config.depth_model).suffix.lower() == ".onnx" else "moge"
+        depth = make_depth_backend(DepthConfig(backend=backend, weights=config.depth_model, output=config.depth_output,
+                                               input_size=config.depth_input_size, device=config.device))
+    inpainter = make_inpainter(config.inpaint_config())
+    matcher = None
+    if config.verify:
+        options = dict(config.matcher_options)
+        if config.matcher_weights:
+            options["weights"] = config.matcher_weights
+        if config.matcher in ("loftr", "roma"):
+            options.setdefault("device", device_name(config.device))
+        matcher = make_matcher(config.matcher, **options)
+    normal = load_normal_backend(NormalImageConfig(device=config.device)) if "normal" in config.modalities else None
+    infrared = load_infrared_backend(InfraredConfig()) if "ir" in config.modalities else None
+    names = {
+        "depth": "demo-exact" if depth_mode == "demo" else depth.name,
+        "inpaint": inpainter.name,
+        "ir": infrared.name if infrared is not None else None,
+        "normal": normal.name if normal is not None else None,
+        "depth_image": DepthImageConfig().backend_name if "depth" in config.modalities else None,
+        "event": f"esim-{config.event_source}" if "event" in config.modalities else None,
+        "verify": matcher.name if matcher is not None else None,
+    }
+    return Backends(depth, inpainter, matcher, normal, infrared, names)
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of this package and the libraries that shape its output."""
+    out = {"python": platform.python_version()}
+    for dist in ("anymatch-warp", "warp-lang", "numpy", "opencv-python-headless", "torch", "kornia",
+                 "onnxruntime", "pillow", "scikit-image"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+
+
+@dataclass
+class RunStats:
+    """Counters of a run (updated from worker threads under ``lock``).
+
+    images_total / images_done: source images to process / processed (including skipped ones);
+    images_resumed: images whose pairs were all finished by an earlier run.
+    pairs_written, kept, rejected (SGCV, written or not), filtered (overlap), skipped (already
+    finished), failures; stage_seconds: summed wall time per stage over all threads.
+    """
+
+    images_total: int = 0
+    images_done: int = 0
+    images_resumed: int = 0
+    pairs_written: int = 0
+    kept: int = 0
+    rejected: int = 0
+    filtered: int = 0
+    skipped: int = 0
+    failures: int = 0
+    started: float = field(default_factory=time.perf_counter)
+    stage_seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def add_time(self, stage: str, seconds: float) -> None:
+        with self.lock:
+            self.stage_seconds[stage] += seconds
+
+    def bump(self, **counts: int) -> None:
+        with self.lock:
+            for k, v in counts.items():
+                setattr(self, k, getattr(self, k) + v)
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+
+class _timed:
+    def __init__(self, stats: RunStats, stage: str):
+        self.stats, self.stage = stats, stage
+
+    def __enter__(self):
+        self.t = time.perf_counter()
+
+    def __exit__(self, *exc):
+        self.stats.add_time(self.stage, time.perf_counter() - self.t)
+
+
+# ---------------------------------------------------------------------------------------------
+# The job
+
+
+@dataclass
+class RenderResult:
+    """What a run did: its stats, the failures (source, stage, reason) and the config record."""
+
+    stats: RunStats
+    failures: list[tuple[str, str, str]]
+    record: dict
+
+
+class Renderer:
+    """Runs the render job into ``out`` (see the module docstring).
+
+    Args:
+        input_spec: a folder, an image file, or ``demo:N``.
+        out: the dataset folder.
+        config: the options.
+        overwrite: replace a dataset made with another config.
+        on_progress: called with the RunStats after every image (from the main thread).
+        on_failure: called with (source, stage, reason) for every failure, as it happens.
+        verbose: failures keep their traceback (passed to ``on_failure`` reasons).
+    """
+
+    def __init__(self, input_spec: str, out: str | Path, config: RenderConfig, *, overwrite: bool = False,
+                 on_progress: Callable[[RunStats], None] | None = None,
+                 on_failure: Callable[[str, str, str], None] | None = None, verbose: bool = False):
+        self.input_spec, self.config, self.overwrite = str(input_spec), config, overwrite
+        self.writer = DatasetWriter(out)
+        self.on_progress = on_progress or (lambda s: None)
+        self.on_failure = on_failure or (lambda *a: None)
+        self.verbose = verbose
+        self.stats = RunStats()
+        self.failures: list[tuple[str, str, str]] = []
+        self._fail_lock = threading.Lock()
+        self.device = device_name(config.device)
+
+    def _fail(self, source: str, stage: str, exc: BaseException) -> None:
+        if isinstance(exc, AnymatchError):
+            reason = one_line_reason(exc)
+        else:  # a bug, not bad input: keep the type (and with -v the traceback) to report it
+            reason = f"internal error {type(exc).__name__}: {one_line_reason(exc)}"
+            if self.verbose:
+                reason += "\n" + "".join(traceback.format_exception(exc))
+        first_line = reason.splitlines()[0]
+        self.writer.record_failure(source, stage, first_line)
+        with self._fail_lock:
+            self.failures.append((source, stage, first_line))
+        self.stats.bump(failures=1)
+        self.on_failure(source, stage, reason)
+
+    def run(self) -> RenderResult:
+        """Do the job. Raises ConfigError/NoDepthSource/InputError (bad INPUT or options) and
+        ModelError (a backend's model file), after logging the latter in failures.jsonl."""
+        cfg = self.config
+        items, discovery_failures, depth_mode = discover(self.input_spec, cfg)
+        done = self.writer.open(cfg.output_options(), overwrite=self.overwrite)
+        try:
+            backends = load_backends(cfg, depth_mode)
+        except ModelError as exc:
+            self._fail(exc.path, "load-model", exc)
+            raise
+        record = {
+            "format_version": FORMAT_VERSION,
+            "input": self.input_spec,
+            "config": cfg.output_options(),
+            "run": {k: getattr(cfg, k) for k in ("batch_size", "workers")} | {"device": self.device},
+            "backends": backends.names,
+            "versions": package_versions(),
+        }
+        self.writer.write_config(record)
+        for exc in discovery_failures:
+            self._fail(exc.path, "discover", exc)
+        n = cfg.pairs_per_image
+        todo = [w for w in items if any(pair_id(w.key, v) not in done for v in range(n))]
+        self.stats.images_total = len(items)
+        self.stats.images_done = self.stats.images_resumed = len(items) - len(todo)
+        self.stats.skipped = sum(1 for w in items for v in range(n) if pair_id(w.key, v) in done)
+        with ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="anymatch") as pool:
+            pending: list[Future] = []
+            try:
+                for batch in self._prepared_batches(todo, pool):
+                    self._process_batch(batch, backends, pool, pending)
+                    pending = self._drain(pending, keep=2 * cfg.workers)
+                self._drain(pending, keep=0)
+            except BaseException:
+                for f in pending:
+                    f.cancel()
+                raise
+        return RenderResult(self.stats, list(self.failures), record)
+
+    def _drain(self, pending: list[Future], keep: int) -> list[Future]:
+        """Wait for finished pair jobs until at most ``keep`` are running; re-raise a kill."""
+        for f in [f for f in pending if f.done()]:
+            pending.remove(f)
+            f.result()  # pair jobs catch their own failures; what surfaces here is a kill
+        while len(pending) > keep:
+            pending.pop(0).result()
+        self.on_progress(self.stats)
+        return pending
+
+    def _prepared_batches(self, todo: list[WorkItem], pool: ThreadPoolExecutor) -> Iterator[list[Prepared]]:
+        """Batches of prepared items; the next batch decodes in the pool while this one computes."""
+        size = self.config.batch_size
+        chunks = [todo[i : i + size] for i in range(0, len(todo), size)]
+
+        def submit(chunk):
+            return [(w, pool.submit(self._prepare_timed, w)) for w in chunk]
+
+        ahead = submit(chunks[0]) if chunks else []
+        for i in range(len(chunks)):
+            current = ahead
+            ahead = submit(chunks[i + 1]) if i + 1 < len(chunks) else []
+            batch = []
+            for work, fut in current:
+                try:
+                    batch.append(fut.result())
+                except Exception as exc:
+                    self._fail(getattr(exc, "path", work.source), "decode", exc)  # the file at fault (a depth file, say)
+                    self.stats.bump(images_done=1)
+            if batch:
+                yield batch
+            else:
+                self.on_progress(self.stats)
+
+    def _prepare_timed(self, work: WorkItem) -> Prepared:
+        with _timed(self.stats, "decode"):
+            return prepare(work, self.config, device=self.device)
+
+    def _depth(self, batch: list[Prepared], backends: Backends) -> list[Prepared]:
+        """Fill ``depth_rel`` of the batch (one backend call; per image again if the batch fails)."""
+        from anymatch_warp.pipeline.depth import estimate_depth
+
+        need = [p for p in batch if p.depth_rel is None]
+        if not need:
+            return batch
+        with _timed(self.stats, "depth"):
+            images = np.stack([p.image for p in need])
+            files = np.stack([p.file_depth for p in need]) if all(p.file_depth is not None for p in need) else None
+            try:
+                res = estimate_depth(images, backends.depth, file_depths=files)
+                groups = [(need, res)]
+            except (InvalidValueError, ModelError):
+                groups = []
+                for p in need:  # find which image spoiled the batch
+                    try:
+                        groups.append(([p], estimate_depth(p.image[None], backends.depth,
+                                                           file_depths=None if p.file_depth is None else p.file_depth[None])))
+                    except AnymatchError as exc:
+                        self._fail(p.work.source, "depth", exc)
+                        self.stats.bump(images_done=1)
+                        p.depth_rel = None
+                        p.depth_backend = "failed"
+        for group, res in groups:
+            for i, p in enumerate(group):
+                p.depth_rel, p.depth_backend = res.depth[i], res.backend
+                p.info["depth_scale"] = float(res.scale[i])
+                if res.intrinsics is not None:
+                    p.info["K_estimated"] = res.intrinsics[i]
+        return [p for p in batch if p.depth_rel is not None]
+
+    def _process_batch(self, batch: list[Prepared], backends: Backends, pool: ThreadPoolExecutor,
+                       pending: list[Future]) -> None:
+        for p in self._depth(batch, backends):
+            try:
+                pending.extend(self._process_image(p, backends, pool))
+            except Exception as exc:
+                self._fail(p.work.source, "views", exc)
+                self.stats.bump(images_done=1)
+            pending[:] = self._drain(pending, keep=2 * self.config.workers)
+
+    def _process_image(self, p: Prepared, backends: Backends, pool: ThreadPoolExecutor) -> list[Future]:
+        """Views and per-image modalities on this thread (Warp); pairs finish in the pool."""
+        from anymatch_warp.pipeline.events import EventConfig
+        from anymatch_warp.pipeline.view import sample_views
+
+        cfg, n, key = self.config, self.config.pairs_per_image, p.work.key
+        rng = sample_rng(cfg.seed, key)
+        with _timed(self.stats, "views"):
+            s = sample_views(p.image, p.depth_rel, n, rng=rng, ranges=cfg.view_ranges(), device=self.device)
+        event_cfg = EventConfig(source=cfg.event_source)
+        event_seeds = rng.integers(0, 2**63, size=n if cfg.event_source == "mesh" else 1)
+        inpaint_seeds = rng.integers(0, 2**31, size=n)
+
+        per_image: dict[str, Any] = {}
+        if "ir" in cfg.modalities:
+            from anymatch_warp.pipeline.modalities import render_infrared_images
+
+            with _timed(self.stats, "modalities"):
+                per_image["ir"] = render_infrared_images(p.image[None], backend=backends.infrared).images[0]
+        views = [v for v in range(n) if pair_id(key, v) not in self.writer.finished]
+        ok = []
+        for v in views:
+            o0, o1 = float(s.views.overlap0[v]), float(s.views.overlap1[v])
+            if cfg.overlap_min <= o0 <= cfg.overlap_max and cfg.overlap_min <= o1 <= cfg.overlap_max:
+                ok.append(v)
+            else:
+                self.writer.discard({"pair_id": pair_id(key, v), "source": p.work.source, "reason": "overlap",
+                                     "overlap0": o0, "overlap1": o1, "pck": None})
+                self.stats.bump(filtered=1)
+        events_future = None
+        if ok and "event" in cfg.modalities and cfg.event_source == "homography":
+            # Events are the costliest modality on a CPU: simulate them in the pool, overlapping
+            # with the depth/normal images here and with the pairs' inpainting and verification.
+            events_future = pool.submit(self._events_timed, p.image, event_seeds[0], event_cfg, None, None)
+        depth_images = normal_images = None
+        if ok and ("depth" in cfg.modalities or "normal" in cfg.modalities):
+            from anymatch_warp.pipeline.modalities import render_depth_images, render_normal_images
+
+            with _timed(self.stats, "modalities"):
+                d0 = np.ascontiguousarray(s.depth0[ok])
+                if "depth" in cfg.modalities:
+                    depth_images = dict(zip(ok, render_depth_images(d0).images))
+                if "normal" in cfg.modalities:
+                    normal_images = dict(zip(ok, render_normal_images(
+                        depth=d0, K=s.K0[ok].astype(np.float32), backend=backends.normal).images))
+        mesh_events = {}
+        if ok and "event" in cfg.modalities and cfg.event_source == "mesh":
+            for v in ok:
+                mesh_events[v] = pool.submit(self._events_timed, p.image, event_seeds[v], event_cfg, s.depth0[v], s.K0[v])
+
+        self.stats.bump(images_done=1)
+        futures = []
+        for v in ok:
+            modal = dict(per_image)
+            if depth_images is not None:
+                modal["depth"] = depth_images[v]
+            if normal_images is not None:
+                modal["normal"] = normal_images[v]
+            ev = mesh_events.get(v, events_future)
+            futures.append(pool.submit(self._finish_pair, p, s, v, int(inpaint_seeds[v]), modal, ev, backends))
+        return futures
+
+    def _events_timed(self, image, seed, event_cfg, depth0, K0):
+        from anymatch_warp.pipeline.events import make_events
+
+        with _timed(self.stats, "modalities"):
+            return make_events(image, np.random.default_rng(int(seed)), event_cfg, depth0=depth0, K0=K0, device=self.device)
+
+    def _finish_pair(self, p: Prepared, s, v: int, inpaint_seed: int, modal: dict, events_future, backends: Backends):
+        """Inpaint, verify and write pair v of image p (runs in the pool; failures are logged)."""
+        try:
+            self._finish_pair_unsafe(p, s, v, inpaint_seed, modal, events_future, backends)
+        except Exception as exc:
+            self._fail(p.work.source, f"pair {pair_id(p.work.key, v)}", exc)
+
+    def _finish_pair_unsafe(self, p, s, v, inpaint_seed, modal, events_future, backends):
+        from anymatch_warp.pipeline.events import polarity_frame
+        from anymatch_warp.pipeline.inpaint import inpaint
+        from anymatch_warp.pipeline.verify import verify_pair
+
+        cfg, pid = self.config, pair_id(p.work.key, v)
+        view = s.views.view(v)
+        with _timed(self.stats, "inpaint"):
+            filled = inpaint(view.image1[None], ~view.valid1[None], backends.inpainter, dilate=cfg.hole_margin,
+                             seeds=np.array([inpaint_seed]))
+        inpainted = filled.masks[0]
+        valid1 = view.valid1 & ~inpainted
+        corr1to0 = np.where(valid1[..., None], view.corr1to0, np.float32(np.nan)).astype(np.float32)
+        depth1 = np.where(valid1, view.depth1, np.float32(0)).astype(np.float32)
+        visible0 = view.visible0.copy()
+        if visible0.any():  # a view-0 pixel landing on an inpainted view-1 pixel has no usable match
+            h1, w1 = valid1.shape
+            q = np.rint(view.corr0to1[visible0]).astype(np.int64)
+            inside = (q[:, 0] >= 0) & (q[:, 0] < w1) & (q[:, 1] >= 0) & (q[:, 1] < h1)
+            ok = np.zeros(len(q), bool)
+            ok[inside] = valid1[q[inside, 1], q[inside, 0]]
+            visible0[visible0] = ok
+        verdict = None
+        if backends.matcher is not None:
+            with _timed(self.stats, "verify"):
+                verdict = verify_pair(p.image, filled.images[0], view.corr0to1, visible0, backends.matcher, cfg.verify_config())
+        kept = verdict is None or verdict.kept
+        row = {
+            "pair_id": pid,
+            "source": p.work.source,
+            "kept": kept,
+            "pck": None if verdict is None else verdict.pck,
+            "overlap0": view.overlap0,
+            "overlap1": view.overlap1,
+            "params": s.params[v].as_dict(),
+            "backends": {k: self._stage_name(k, p, backends) for k in ("depth", "inpaint", "ir", "normal", "event", "verify")},
+            "sample_id": p.work.key,
+            "view_index": v,
+            "size": cfg.size,
+        }
+        if not kept:
+            self.stats.bump(rejected=1)
+            if not cfg.write_rejected:
+                self.writer.discard({k: row[k] for k in ("pair_id", "source", "pck", "overlap0", "overlap1")} | {"reason": "verify"})
+                return
+        files = PairFiles()
+        files.images = {"image0": p.image, "image1": filled.images[0], "image1_raw": view.image1,
+                        "valid1": valid1.astype(np.uint8) * 255, "visible0": visible0.astype(np.uint8) * 255}
+        for name in ("ir", "depth", "normal"):
+            if name in modal:
+                files.images[f"image0_{name}"] = modal[name]
+        files.arrays = {"depth0": np.asarray(s.depth0[v], np.float32), "depth1": depth1,
+                        "corr1to0": corr1to0, "corr0to1": np.asarray(view.corr0to1, np.float32)}
+        if events_future is not None:
+            ev = events_future.result()
+            files.images["image0_event"] = polarity_frame(ev.last)
+            files.events = (ev.stream, ev.params)
+        files.meta = {
+            "K0": s.K0[v], "K1": s.K1[v], "T_0to1": s.T_0to1[v],
+            "verify": None if verdict is None else verdict.to_dict(),
+            "source_info": p.info,
+            "depth_image_backend": backends.names.get("depth_image"),
+            "seed": cfg.seed,
+            "inpaint_seed": inpaint_seed,
+            "inpainted_pixels": int(inpainted.sum()),
+        }
+        with _timed(self.stats, "write"):
+            self.writer.write_pair(row, files)
+        self.stats.bump(pairs_written=1, kept=int(kept))
+
+    def _stage_name(self, stage: str, p: Prepared, backends: Backends) -> str | None:
+        if stage == "depth":
+            return p.depth_backend
+        return backends.names.get(stage)
+
+
+def render(input_spec: str, out: str | Path, config: RenderConfig = RenderConfig(), **options: Any) -> RenderResult:
+    """Run the render job (``Renderer(...).run()``); see :class:`Renderer` for ``options``."""
+    return Renderer(input_spec, out, config, **options).run()

@@ -1,0 +1,267 @@
+"""The dataset writer: the on-disk contract of a render run (documented in docs/DATASET.md).
+
+Layout of OUT::
+
+    config.json        the resolved run config, package versions, backend of every stage
+    manifest.jsonl     one JSON row per written pair, appended as pairs finish
+    discarded.jsonl    one row per pair filtered out and not written (overlap, SGCV), for resuming
+    failures.jsonl     one row per input or pair that failed in the latest run
+    pairs/<pair_id>/   the kept pairs' files
+    rejected/<pair_id>/  SGCV-rejected pairs, with --write-rejected
+    .tmp/              pairs being written (a pair folder is complete once renamed out of here)
+
+Crash safety: a pair's files are written into ``.tmp/<pair_id>/`` and the folder is renamed
+into place (atomic on one file system); only then is its manifest row appended, as one
+``write`` of one line. A pair is finished when its folder exists *and* its row is present.
+:meth:`DatasetWriter.open` cleans up after a killed run: it empties ``.tmp/``, drops a trailing
+half-written manifest line, and removes pair folders that never got their row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from anymatch_warp.errors import ConfigError, ShapeError
+
+FORMAT_VERSION = 1
+
+MANIFEST = "manifest.jsonl"
+DISCARDED = "discarded.jsonl"
+FAILURES = "failures.jsonl"
+CONFIG = "config.json"
+PAIRS_DIR = "pairs"
+REJECTED_DIR = "rejected"
+TMP_DIR = ".tmp"
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write (H, W, 3) uint8 RGB or (H, W) uint8 grey as PNG (cv2 wants BGR order)."""
+    a = np.asarray(image)
+    if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
+        raise ShapeError(path.name, "(H, W, 3) or (H, W) uint8", f"{a.shape} {a.dtype}")
+    ok, data = cv2.imencode(".png", a[..., ::-1] if a.ndim == 3 else a, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    path.write_bytes(data.tobytes())
+
+
+def read_png(path: str | Path) -> np.ndarray:
+    """Read a PNG written by :func:`write_png` back: (H, W, 3) uint8 RGB or (H, W) uint8."""
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise OSError(f"{path}: not a readable PNG")
+    return np.ascontiguousarray(a[..., ::-1]) if a.ndim == 3 else a
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def to_json(value: Any, **options: Any) -> str:
+    """JSON text; numpy arrays/scalars become lists/numbers, NaN becomes null (strict JSON)."""
+    return json.dumps(_nan_to_none(value), default=_json_default, allow_nan=False, **options)
+
+
+def _nan_to_none(value: Any) -> Any:
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_none(v) for v in value]
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        return [_nan_to_none(v) for v in value.tolist()]
+    return value
+
+
+def _read_rows(path: Path, *, repair: bool) -> list[dict]:
+    """Rows of a JSONL file; a trailing line without newline (a killed append) is dropped and,
+    with ``repair``, cut from the file."""
+    if not path.is_file():
+        return []
+    data = path.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if repair and len(complete) != len(data):
+        with open(path, "r+b") as f:
+            f.truncate(len(complete))
+    rows = []
+    for line in complete.decode("utf-8").splitlines():
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a torn line in the middle cannot come from our appends; ignore it
+    return rows
+
+
+@dataclass
+class PairFiles:
+    """Everything written for one pair (arrays as the contract in docs/DATASET.md).
+
+    images: name → (S, S, 3) uint8 RGB or (S, S) uint8 mask, written as ``<name>.png``.
+    arrays: name → array written as ``<name>.npy``.
+    events: the raw event stream for ``events0.npz`` (``(EventStream, params)``) or None.
+    meta: extra fields of ``meta.json`` (K0, K1, T_0to1, ...), merged with the manifest row.
+    """
+
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    events: tuple | None = None
+    meta: dict = field(default_factory=dict)
+
+
+class DatasetWriter:
+    """Writes one dataset folder; thread-safe (pairs may be written from a worker pool).
+
+    Usage: ``w = DatasetWriter(out)``; ``w.open(config, overwrite=...)`` (checks a previous run's
+    config and cleans up after a kill); ``w.write_config(record)``; then ``w.write_pair`` /
+    ``w.discard`` / ``w.record_failure`` as work finishes; ``w.finished`` holds the pair ids done.
+    """
+
+    def __init__(self, out: str | Path):
+        self.out = Path(out)
+        self._lock = threading.Lock()
+        self.finished: set[str] = set()
+
+    # ---- run start ------------------------------------------------------------------------
+
+    def open(self, config: Mapping[str, Any], *, overwrite: bool = False) -> set[str]:
+        """Prepare OUT for a run of ``config`` (the options that change the output).
+
+        A previous run's config.json must hold the same ``config`` section, else ConfigError
+        (unless ``overwrite``, which deletes the previous dataset first). Returns the ids of
+        the pairs already finished (written with their row, or discarded).
+        """
+        out = self.out
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"{out}: OUT exists and is not a folder")
+        previous = out / CONFIG
+        if previous.is_file() and not overwrite:
+            try:
+                old = json.loads(previous.read_text())["config"]
+            except (ValueError, KeyError, TypeError):
+                raise ConfigError(f"{previous}: unreadable config of an earlier run; pass --overwrite to replace it") from None
+            new = json.loads(to_json(config))
+            if old != new:
+                changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+                raise ConfigError(
+                    f"{out}: holds a dataset made with a different config (changed: {', '.join(changed)}); "
+                    "pass --overwrite to replace it, or choose another OUT"
+                )
+        if overwrite:
+            for name in (PAIRS_DIR, REJECTED_DIR, TMP_DIR):
+                shutil.rmtree(out / name, ignore_errors=True)
+            for name in (MANIFEST, DISCARDED, FAILURES, CONFIG):
+                (out / name).unlink(missing_ok=True)
+        for name in (PAIRS_DIR, REJECTED_DIR, TMP_DIR):
+            (out / name).mkdir(parents=True, exist_ok=True)
+        for stale in (out / TMP_DIR).iterdir():  # a killed run's half-written pairs
+            shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
+        rows = _read_rows(out / MANIFEST, repair=True)
+        with_row = {r["pair_id"]: r for r in rows if "pair_id" in r}
+        done = set()
+        for pair_id, row in with_row.items():
+            folder = out / (REJECTED_DIR if not row.get("kept", True) else PAIRS_DIR) / pair_id
+            if folder.is_dir():
+                done.add(pair_id)
+        for parent in (PAIRS_DIR, REJECTED_DIR):
+            for folder in (out / parent).iterdir():
+                if folder.name not in done:  # renamed but killed before its row: redo it
+                    shutil.rmtree(folder, ignore_errors=True)
+        if len(done) != len(with_row):  # rows whose folder vanished: rewrite the manifest without them
+            self._rewrite(out / MANIFEST, [r for r in rows if r.get("pair_id") in done])
+        done |= {r["pair_id"] for r in _read_rows(out / DISCARDED, repair=True) if "pair_id" in r}
+        (out / FAILURES).write_text("")  # failures describe the latest run (failed inputs are retried)
+        self.finished = done
+        return set(done)
+
+    @staticmethod
+    def _rewrite(path: Path, rows: list[dict]) -> None:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(to_json(r) + "\n" for r in rows))
+        os.replace(tmp, path)
+
+    def write_config(self, record: Mapping[str, Any]) -> None:
+        """Write OUT/config.json (atomically); ``record["config"]`` is what reruns compare."""
+        path = self.out / CONFIG
+        tmp = path.with_name(CONFIG + ".tmp")
+        tmp.write_text(to_json(record, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+
+    # ---- during the run -------------------------------------------------------------------
+
+    def _append(self, name: str, row: Mapping[str, Any]) -> None:
+        line = (to_json(row) + "\n").encode("utf-8")
+        with self._lock, open(self.out / name, "ab") as f:
+            f.write(line)  # one write of one line: a kill leaves at most a torn last line
+
+    def write_pair(self, row: dict, files: PairFiles) -> dict:
+        """Write one pair atomically and append its manifest row.
+
+        Args:
+            row: the manifest row without ``files`` and ``format_version`` (added here);
+                ``row["kept"]`` chooses ``pairs/`` or ``rejected/``.
+            files: the pair's content.
+
+        Returns:
+            the manifest row as written.
+        """
+        pair_id = row["pair_id"]
+        parent = PAIRS_DIR if row.get("kept", True) else REJECTED_DIR
+        tmp = self.out / TMP_DIR / pair_id
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        names: dict[str, str] = {}
+        for name, image in files.images.items():
+            write_png(tmp / f"{name}.png", image)
+            names[name] = f"{name}.png"
+        for name, array in files.arrays.items():
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(array), allow_pickle=False)
+            names[name] = f"{name}.npy"
+        if files.events is not None:
+            from anymatch_warp.pipeline.events import save_events
+
+            stream, params = files.events
+            save_events(tmp / "events0.npz", stream, params)
+            names["events0"] = "events0.npz"
+        names["meta"] = "meta.json"
+        full = {"pair_id": pair_id, "format_version": FORMAT_VERSION, **{k: v for k, v in row.items() if k != "pair_id"}}
+        full["files"] = {k: f"{parent}/{pair_id}/{v}" for k, v in sorted(names.items())}
+        (tmp / "meta.json").write_text(to_json({**full, **files.meta}, indent=2) + "\n")
+        final = self.out / parent / pair_id
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        self._append(MANIFEST, full)
+        with self._lock:
+            self.finished.add(pair_id)
+        return full
+
+    def discard(self, row: Mapping[str, Any]) -> None:
+        """Record a pair that was computed but not written (``reason``: overlap or verify)."""
+        self._append(DISCARDED, {"format_version": FORMAT_VERSION, **row})
+        with self._lock:
+            self.finished.add(row["pair_id"])
+
+    def record_failure(self, source: str, stage: str, reason: str) -> None:
+        """Append a failure row: which input, at which stage, why (one line)."""
+        self._append(FAILURES, {"source": str(source), "stage": stage, "reason": reason})
+
+
+def read_manifest(out: str | Path) -> list[dict]:
+    """The manifest rows of a dataset folder (complete lines only)."""
+    return _read_rows(Path(out) / MANIFEST, repair=False)

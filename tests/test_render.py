@@ -1,0 +1,112 @@
+"""Unit tests of the render job's parts: ids and generators, the config, the writer's crash
+recovery, and the demo scenes' exact depth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from anymatch_warp.errors import ConfigError
+from anymatch_warp.pipeline.demo import demo_scene_geometry, parse_demo, render_demo_scene
+from anymatch_warp.pipeline.render import RenderConfig, pair_id, parse_modalities, sample_rng, stable_hash
+from anymatch_warp.pipeline.writer import DatasetWriter, PairFiles, read_manifest
+
+
+def test_ids_and_generators_are_stable_and_distinct():
+    assert stable_hash("a/b") == stable_hash("a/b") != stable_hash("a/c")
+    assert stable_hash("x") == int.from_bytes(__import__("hashlib").sha256(b"x").digest()[:8], "little")
+    np.testing.assert_array_equal(sample_rng(3, "k").random(4), np.random.default_rng([3, stable_hash("k")]).random(4))
+    assert not np.array_equal(sample_rng(3, "k").random(4), sample_rng(4, "k").random(4))
+    ids = {pair_id(k, v) for k in ("a b/c", "a_b/c", "a b__c") for v in range(3)}
+    assert len(ids) == 9 and all("/" not in i and " " not in i for i in ids)
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(ConfigError, match="unknown keys"):
+        RenderConfig.from_dict({"sise": 3})
+    with pytest.raises(ConfigError, match="modalities"):
+        RenderConfig(modalities=("ir", "sonar"))
+    with pytest.raises(ConfigError, match="overlap"):
+        RenderConfig(overlap_min=0.8, overlap_max=0.5)
+    with pytest.raises(ConfigError, match="eta"):
+        RenderConfig(eta=2.0)
+    with pytest.raises(ConfigError, match="depth_model"):
+        RenderConfig(depth_backend="onnx")
+    c = RenderConfig.from_dict({"pairs-per-image": 2, "modalities": "event,ir", "focal_range": [0.6, 0.7]})
+    assert c.modalities == ("ir", "event") and c.pairs_per_image == 2 and c.focal_range == (0.6, 0.7)
+    assert parse_modalities("none") == () and parse_modalities("all") == ("ir", "depth", "normal", "event")
+    assert "workers" not in c.output_options() and "seed" in c.output_options()
+    r = RenderConfig(difficulty="hard").view_ranges()
+    assert r.rotation_deg[0] == (-7.5 * 1.5, 7.5 * 1.5) and r.t[2] == (-0.75, 0.75) and r.f == (0.58, 0.88)
+
+
+def _pair(writer, pid, kept=True):
+    files = PairFiles(images={"image0": np.zeros((4, 4, 3), np.uint8)}, arrays={"depth0": np.ones((4, 4), np.float32)})
+    return writer.write_pair({"pair_id": pid, "kept": kept, "source": "s"}, files)
+
+
+def test_writer_recovers_from_a_kill(tmp_path):
+    w = DatasetWriter(tmp_path)
+    w.open({"a": 1})
+    w.write_config({"config": {"a": 1}})
+    row = _pair(w, "p0")
+    assert row["files"]["image0"] == "pairs/p0/image0.png" and row["format_version"] == 1
+    _pair(w, "p1")
+    json_meta = json.loads((tmp_path / "pairs/p0/meta.json").read_text())
+    assert json_meta["pair_id"] == "p0"
+    # simulate: a torn manifest line, a pair renamed but without its row, a half-written temp pair
+    with open(tmp_path / "manifest.jsonl", "ab") as f:
+        f.write(b'{"pair_id": "p2", "kep')
+    (tmp_path / "pairs/p3").mkdir()
+    (tmp_path / ".tmp/p4").mkdir()
+    (tmp_path / ".tmp/p4/image0.png").write_bytes(b"half")
+    w2 = DatasetWriter(tmp_path)
+    done = w2.open({"a": 1})
+    assert done == {"p0", "p1"}
+    assert sorted(p.name for p in (tmp_path / "pairs").iterdir()) == ["p0", "p1"]
+    assert list((tmp_path / ".tmp").iterdir()) == []
+    assert (tmp_path / "manifest.jsonl").read_bytes().endswith(b"\n")
+    assert [r["pair_id"] for r in read_manifest(tmp_path)] == ["p0", "p1"]
+    w2.discard({"pair_id": "p5", "reason": "verify"})
+    assert DatasetWriter(tmp_path).open({"a": 1}) == {"p0", "p1", "p5"}
+    with pytest.raises(ConfigError, match="different config"):
+        DatasetWriter(tmp_path).open({"a": 2})
+    assert DatasetWriter(tmp_path).open({"a": 2}, overwrite=True) == set()
+    assert read_manifest(tmp_path) == []
+
+
+def test_writer_writes_nan_as_null_and_rejected_to_their_folder(tmp_path):
+    w = DatasetWriter(tmp_path)
+    w.open({})
+    files = PairFiles(meta={"x": float("nan"), "K0": np.eye(3)})
+    row = w.write_pair({"pair_id": "r", "kept": False, "pck": float("nan")}, files)
+    assert row["files"]["meta"] == "rejected/r/meta.json"
+    meta = json.loads((tmp_path / "rejected/r/meta.json").read_text())
+    assert meta["x"] is None and meta["pck"] is None and meta["K0"] == np.eye(3).tolist()
+
+
+def test_parse_demo():
+    assert parse_demo("demo:3") == 3 and parse_demo("photos/") is None
+    for bad in ("demo:", "demo:0", "demo:x"):
+        with pytest.raises(ConfigError):
+            parse_demo(bad)
+
+
+def test_demo_scene_depth_is_exactly_the_planes():
+    """Every pixel's lifted point (K⁻¹ · depth) lies on one of the scene's face planes."""
+    size = 64
+    scene = render_demo_scene(1, size, device="cpu")
+    again = render_demo_scene(1, size, device="cpu")
+    np.testing.assert_array_equal(scene.image, again.image)
+    faces, f, R_cam = demo_scene_geometry(1)
+    assert (scene.depth > 0).mean() > 0.99 and scene.image.shape == (size, size, 3)
+    y, x = np.mgrid[:size, :size]
+    m = scene.depth > 0
+    rays = np.stack([x[m], y[m], np.ones(m.sum())], -1) @ np.linalg.inv(scene.K).T
+    X_world = (rays * scene.depth[m, None].astype(np.float64)) @ R_cam.T  # X_world = R_cam · X_cam
+    dist = np.full(len(X_world), np.inf)
+    for centre, u, v, _ in faces:
+        n = np.cross(u, v)
+        n /= np.linalg.norm(n)
+        dist = np.minimum(dist, np.abs((X_world - centre) @ n))
+    assert np.max(dist) < 1e-3 * np.max(scene.depth)
