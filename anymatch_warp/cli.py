@@ -218,7 +218,7 @@ def render(ctx: click.Context, input_spec: str, out: Path, config_file: str | No
     """
     import warp as wp
 
-    wp.config.quiet = not verbose  # Warp's start-up and module-load lines would go to stdout
+    wp.config.log_level = wp.LOG_INFO if verbose else wp.LOG_WARNING  # else Warp prints start-up and module-load lines to stdout
     from anymatch_warp.pipeline.render import NoDepthSource, RenderConfig, Renderer
 
     console = Console(verbose=verbose)

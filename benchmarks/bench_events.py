@@ -203,7 +203,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.repeats, args.warmup = 128, 2, 1
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else [])
     print(f"event camera: {args.size}x{args.size}, {args.steps} steps, C = {args.threshold}, "

@@ -159,7 +159,7 @@ def main():
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: 128², B = 1, 4")
     args = ap.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     if args.quick:
         args.batches, args.sizes = [1, 4], [128]
