@@ -1,0 +1,157 @@
+"""anymatch_warp.export: LoFTR and RoMa scene-info indices, read back the way their training code
+reads them (LoFTR ``src/datasets/megadepth.py``, RoMa ``romatch/datasets/megadepth.py``)."""
+
+import json
+import os
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+from test_data import write_pair_dataset
+
+from anymatch_warp.errors import ConfigError
+from anymatch_warp.export import describe_export, export_loftr, export_roma
+
+h5py = pytest.importorskip("h5py")
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    root = tmp_path_factory.mktemp("out")
+    rows = write_pair_dataset(root, np.random.default_rng(11), n_pairs=5,
+                              modalities_of=lambda k: ("ir", "event") if k != 2 else ("event",),
+                              row_of=lambda k: {"kept": k != 1})
+    return root, {r["pair_id"]: r for r in rows}
+
+
+def _meta(root, row):
+    return json.loads((root / row["files"]["meta"]).read_text())
+
+
+def _loftr_pairs(npz_path, root, min_overlap_score=0.0):
+    """What LoFTR's MegaDepthDataset takes from one scene (EfficientLoFTR reads the same keys)."""
+    scene_info = dict(np.load(npz_path, allow_pickle=True))
+    pair_infos = [p for p in scene_info.pop("pair_infos").copy() if p[1] > min_overlap_score]
+    for (idx0, idx1), overlap_score, central_matches in pair_infos:
+        T0, T1 = scene_info["poses"][idx0], scene_info["poses"][idx1]
+        yield {
+            "image0": cv2.imread(os.path.join(root, scene_info["image_paths"][idx0]), cv2.IMREAD_GRAYSCALE),
+            "depth1": np.array(h5py.File(os.path.join(root, scene_info["depth_paths"][idx1]), "r")["depth"]),
+            "depth0": np.array(h5py.File(os.path.join(root, scene_info["depth_paths"][idx0]), "r")["depth"]),
+            "K0": scene_info["intrinsics"][idx0].copy().reshape(3, 3),
+            "K1": scene_info["intrinsics"][idx1].copy().reshape(3, 3),
+            "T_0to1": np.matmul(T1, np.linalg.inv(T0))[:4, :4],
+            "pair_names": (scene_info["image_paths"][idx0], scene_info["image_paths"][idx1]),
+            "overlap": overlap_score,
+            "central_matches": central_matches,
+        }
+
+
+def _pair_id(path):
+    return path.split("/")[-2]
+
+
+def test_loftr_index_agrees_with_manifest(out):
+    root, rows = out
+    result = export_loftr(root, modalities=("rgb", "ir", "event"), pairs_per_scene=2)
+    assert result.list_path == root / "index" / "loftr" / "train_list.txt"
+    names = result.list_path.read_text().split()
+    assert names == [p.stem for p in result.scenes]
+    # kept pairs p000, p002, p003, p004; p002 has no IR
+    assert result.pairs_per_modality == {"rgb": 4, "ir": 3, "event": 4}
+    assert names == ["anymatch_rgb_0000", "anymatch_rgb_0001", "anymatch_ir_0000", "anymatch_ir_0001", "anymatch_event_0000", "anymatch_event_0001"]
+    assert result.depth_files == 8
+    seen = {"rgb": [], "ir": [], "event": []}
+    for name in names:
+        modality = name.split("_")[1]
+        for pair in _loftr_pairs(result.dest / "scene_info" / f"{name}.npz", str(root)):
+            pid = _pair_id(pair["pair_names"][0])
+            seen[modality].append(pid)
+            row, meta = rows[pid], _meta(root, rows[pid])
+            assert pair["pair_names"] == (row["files"]["image0" if modality == "rgb" else f"image0_{modality}"], row["files"]["image1"])
+            np.testing.assert_allclose(pair["K0"], meta["K0"], rtol=1e-12)
+            np.testing.assert_allclose(pair["K1"], meta["K1"], rtol=1e-12)
+            np.testing.assert_allclose(pair["T_0to1"], meta["T_0to1"], atol=1e-12)
+            assert pair["overlap"] == pytest.approx(min(row["overlap0"], row["overlap1"]))
+            np.testing.assert_array_equal(pair["depth0"], np.load(root / row["files"]["depth0"]))
+            np.testing.assert_array_equal(pair["depth1"], np.load(root / row["files"]["depth1"]))
+            assert pair["image0"].shape == pair["depth0"].shape
+            # the central match is a ground-truth match: view-1 pixel (x1, y1) has source (x0, y0)
+            x0, y0, x1, y1 = pair["central_matches"][0]
+            corr = np.load(root / row["files"]["corr1to0"])
+            np.testing.assert_allclose(corr[int(y1), int(x1)], (x0, y0))
+    assert seen == {"rgb": ["p000", "p002", "p003", "p004"], "ir": ["p000", "p003", "p004"], "event": ["p000", "p002", "p003", "p004"]}
+    # LoFTR's overlap filter (strictly greater) applies to our overlap scores
+    scene = result.dest / "scene_info" / "anymatch_rgb_0000.npz"
+    cut = min(min(rows[p]["overlap0"], rows[p]["overlap1"]) for p in ("p000", "p002"))
+    assert len(list(_loftr_pairs(scene, str(root), cut))) == 1
+    assert "4 scene" not in describe_export(result) and "6 scene(s)" in describe_export(result)
+
+
+def test_roma_index_agrees_with_manifest_and_its_pixel_convention(out):
+    root, rows = out
+    result = export_roma(root, pair_filter={"kept": None}, pairs_per_scene=10)
+    assert result.scenes == [root / "prep_scene_info" / "anymatch_rgb_0000.npy"] and result.list_path is None
+    info = np.load(result.scenes[0], allow_pickle=True).item()
+    assert set(info) == {"image_paths", "depth_paths", "intrinsics", "poses", "pairs", "overlaps"}
+    assert info["pairs"].shape == (5, 2) and info["overlaps"].shape == (5,)
+    # RoMa's own filtering and reading
+    threshold = (info["overlaps"] > 0.0) & (info["overlaps"] < 1.0)
+    assert threshold.all()
+    for (idx1, idx2), overlap in zip(info["pairs"], info["overlaps"]):
+        T_1to2 = np.matmul(info["poses"][idx2], np.linalg.inv(info["poses"][idx1]))[:4, :4]
+        im_A = Image.open(os.path.join(root, info["image_paths"][idx1]))
+        depth_B = np.array(h5py.File(os.path.join(root, info["depth_paths"][idx2]), "r")["depth"])
+        pid = _pair_id(info["image_paths"][idx1])
+        row, meta = rows[pid], _meta(root, rows[pid])
+        assert overlap == pytest.approx(min(row["overlap0"], row["overlap1"]))
+        np.testing.assert_allclose(T_1to2, meta["T_0to1"], atol=1e-12)
+        assert im_A.size == (depth_B.shape[1], depth_B.shape[0]) and im_A.mode == "RGB"
+        K_A, K_B = info["intrinsics"][idx1].reshape(3, 3), info["intrinsics"][idx2].reshape(3, 3)
+        np.testing.assert_allclose(K_A[:2, 2], np.array(meta["K0"])[:2, 2] + 0.5)
+        # RoMa's frame (pixel (i, j) centred at (j + .5, i + .5)): depth of view B reprojected
+        # with its intrinsics lands on the ground-truth source pixel + 0.5 in view A
+        corr = np.load(root / row["files"]["corr1to0"])
+        ys, xs = np.nonzero(np.isfinite(corr).all(-1) & (depth_B > 0))
+        rays = np.linalg.inv(K_B) @ np.c_[xs + 0.5, ys + 0.5, np.ones(len(xs))].T
+        X = np.linalg.inv(T_1to2) @ np.r_[rays * depth_B[ys, xs], np.ones((1, len(xs)))]
+        p = K_A @ X[:3]
+        err = np.linalg.norm((p[:2] / p[2]).T - (corr[ys, xs] + 0.5), axis=1)
+        assert len(err) > 300 and np.percentile(err, 99) < 0.05
+
+
+def test_depth_files_are_reused_and_refreshed(out, tmp_path):
+    root, rows = out
+    export_loftr(root, dest=tmp_path / "a")
+    again = export_loftr(root, dest=tmp_path / "b")
+    assert again.depth_files == 0
+    npy = root / rows["p003"]["files"]["depth0"]
+    stat = npy.stat()
+    os.utime(npy, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9 * 100))
+    assert export_roma(root, dest=tmp_path / "c").depth_files == 1
+    assert not list(root.rglob("*.tmp*"))
+
+
+def test_paths_relative_to_another_data_root(out, tmp_path):
+    root, rows = out
+    data_root = tmp_path / "elsewhere"
+    data_root.mkdir()
+    result = export_loftr(root, dest=tmp_path / "idx", data_root=data_root, pair_filter={"kept": True, "overlap0": (0.0, 1.0)})
+    info = np.load(result.scenes[0], allow_pickle=True)
+    for rel in info["image_paths"]:
+        assert not os.path.isabs(rel) and os.path.isfile(os.path.join(data_root, rel))
+    assert (os.path.realpath(os.path.join(data_root, info["image_paths"][0]))
+            == os.path.realpath(root / rows["p000"]["files"]["image0"]))
+
+
+def test_bad_options(out, monkeypatch):
+    root, _ = out
+    for kwargs in ({"modalities": ("thermal",)}, {"modalities": ()}, {"modalities": ("ir", "ir")}, {"pairs_per_scene": 0},
+                   {"scene_prefix": "a/b"}, {"scene_prefix": ""}, {"pair_filter": {"overlap": (0, 1)}}):
+        with pytest.raises(ConfigError):
+            export_loftr(root, **kwargs)
+    monkeypatch.setitem(sys.modules, "h5py", None)
+    with pytest.raises(ConfigError, match="h5py"):
+        export_roma(root)
