@@ -41,7 +41,6 @@ depth edges). docs/LOADER.md describes the same, with the exporters of ``anymatc
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -53,6 +52,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.errors import ConfigError, InputError
 
 FORMAT_VERSION = 1
@@ -169,16 +169,6 @@ def _range(name: str, value: Any) -> tuple[float, float] | None:
     return lo, hi
 
 
-def _from_mapping(cls: type, values: Mapping[str, Any], section: str) -> Any:
-    if not isinstance(values, Mapping):
-        raise ConfigError(f"{section}: expected a mapping, got {type(values).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"{section}: unknown keys {unknown}; known: {sorted(known)}")
-    return cls(**values)
-
-
 @dataclass(frozen=True)
 class PairFilter:
     """Which manifest rows to use. Ranges are inclusive (low, high); None means no bound.
@@ -202,7 +192,7 @@ class PairFilter:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "PairFilter":
         """Build from a mapping, rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "filter")
+        return config_from_dict(cls, values, "filter")
 
     def accepts(self, record: PairRecord) -> bool:
         if self.kept is not None and record.kept != self.kept:
@@ -365,7 +355,7 @@ class LoaderConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "LoaderConfig":
         """Build from a mapping (e.g. parsed YAML), rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "loader")
+        return config_from_dict(cls, values, "loader")
 
 
 def _read_image(path: Path, grayscale: bool) -> np.ndarray:

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Protocol, runtime_checkable
+from typing import Any, Callable, Literal, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
+from anymatch_warp.config import config_from_dict  # noqa: F401  (re-exported for older imports)
 from anymatch_warp.errors import ConfigError, ModelError, ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -108,19 +109,6 @@ class ImageNetwork(Protocol):
     def __call__(self, images: np.ndarray) -> np.ndarray:
         """images: (B, H, W, 3) uint8 RGB → (B, C, H', W') float32 raw network values."""
         ...
-
-
-def config_from_dict(cls: type, values: Mapping[str, Any], section: str):
-    """Build the config dataclass ``cls`` from a mapping (e.g. parsed YAML).
-
-    Unknown keys are a ConfigError naming ``section``; lists become tuples (configs are frozen).
-    Value checks stay in each config's ``__post_init__``.
-    """
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"{section}: unknown keys {unknown}; known: {sorted(known)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:

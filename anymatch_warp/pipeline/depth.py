@@ -29,13 +29,13 @@ from typing import Any, Literal, Mapping, Protocol
 import numpy as np
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.backends import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     InputSpec,
     device_name,
     one_line_reason,
-    config_from_dict,
     file_sha256,
     load_network,
 )

@@ -39,7 +39,7 @@ from anymatch_warp.evaluation import (
     corner_error, estimate_homography, homography_auc, homography_correspondence, make_homography_pair,
     pck, pose_auc, pose_error, rng_from_key,
 )
-from anymatch_warp.pipeline.backends import config_from_dict
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.matchers import Matcher, Matches
 from anymatch_warp.pipeline.writer import MANIFEST, read_manifest, read_png, to_json
 

@@ -36,8 +36,8 @@ import cv2
 import numpy as np
 
 from anymatch_warp.errors import ConfigError, ModelError, ShapeError
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.backends import (
-    config_from_dict,
     device_name,
     file_sha256,
     one_line_reason,

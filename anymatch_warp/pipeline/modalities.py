@@ -24,12 +24,13 @@ run does not reload them per batch; weights only ever come from the path the use
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping, NamedTuple, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
 from anymatch_warp.kernels.normals import encode_normals_dsine, estimate_normals
 from anymatch_warp.pipeline.backends import InputSpec, Network, load_network
@@ -152,29 +153,6 @@ def _check_choice(name: str, value: Any, choices: tuple) -> None:
         raise ConfigError(f"{name}: expected one of {list(choices)}, got {value!r}")
 
 
-def _from_mapping(cls: type, values: Mapping[str, Any], section: str) -> Any:
-    """Build config dataclass ``cls`` from a mapping (e.g. parsed YAML): unknown keys are a
-    ConfigError, nested dataclass fields are built from nested mappings, lists become tuples."""
-    if not isinstance(values, Mapping):
-        raise ConfigError(f"{section}: expected a mapping, got {type(values).__name__}")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"{section}: unknown keys {unknown}; known: {sorted(known)}")
-    kwargs = {}
-    for key, value in values.items():
-        nested = _NESTED.get((cls, key))
-        if nested is not None and isinstance(value, Mapping):
-            value = _from_mapping(nested, value, f"{section}.{key}")
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:  # a required key is missing
-        raise ConfigError(f"{section}: {exc}") from None
-
-
 @dataclass(frozen=True)
 class NetworkConfig:
     """A network in a local file (never downloaded), loaded through ``pipeline.backends``.
@@ -206,7 +184,7 @@ class NetworkConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "NetworkConfig":
         """Build from a mapping, rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "network")
+        return config_from_dict(cls, values, "network", nested={"input_spec": lambda v: config_from_dict(InputSpec, v, "network.input_spec")})
 
     def load(self, *, device: Any = "auto") -> Network:
         """Load the network on ``device`` (ModelError for a missing or unusable file)."""
@@ -259,7 +237,7 @@ class NormalImageConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "NormalImageConfig":
         """Build from a mapping, rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "normal")
+        return config_from_dict(cls, values, "normal", nested={"network": NetworkConfig.from_dict})
 
 
 @dataclass(frozen=True)
@@ -291,7 +269,7 @@ class DepthImageConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "DepthImageConfig":
         """Build from a mapping, rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "depth_image")
+        return config_from_dict(cls, values, "depth_image")
 
     @property
     def backend_name(self) -> str:
@@ -370,15 +348,9 @@ class InfraredConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "InfraredConfig":
         """Build from a mapping, rejecting unknown keys (ConfigError)."""
-        return _from_mapping(cls, values, "infrared")
+        return config_from_dict(cls, values, "infrared", nested={"network": NetworkConfig.from_dict, "pseudo_thermal": lambda v: config_from_dict(PseudoThermalParams, v, "infrared.pseudo_thermal")})
 
 
-_NESTED = {
-    (NetworkConfig, "input_spec"): InputSpec,
-    (NormalImageConfig, "network"): NetworkConfig,
-    (InfraredConfig, "network"): NetworkConfig,
-    (InfraredConfig, "pseudo_thermal"): PseudoThermalParams,
-}
 
 
 # --------------------------------------------------------------------------------------------

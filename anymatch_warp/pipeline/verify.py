@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ShapeError
-from anymatch_warp.pipeline.backends import config_from_dict
+from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.matchers import Matcher, Matches
 
 
