@@ -85,6 +85,7 @@ class Console:
             ("filtered (overlap)", s.filtered),
             ("already finished", s.skipped),
             ("failures", s.failures),
+            ("excluded", s.excluded),
             ("images", f"{s.images_done}/{s.images_total}"),
             ("wall time", _duration(s.elapsed)),
             ("pairs/s", f"{s.pairs_written / max(s.elapsed, 1e-9):.2f}"),
@@ -150,7 +151,7 @@ _OPTION_FIELDS = (
     "beta_range", "rotation_range", "txy_range", "tz_range", "depth_backend", "depth_model", "depth_output",
     "depth_input_size", "png_depth_scale", "max_pixels", "inpaint", "inpaint_weights", "hole_margin", "modalities",
     "event_source", "verify", "matcher", "matcher_weights", "tau", "eta", "write_rejected", "device",
-    "batch_size", "workers", "seed",
+    "batch_size", "workers", "seed", "exclude", "shard", "executor", "ray_address", "ray_workers", "ray_gpus_per_worker",
 )
 
 
@@ -200,6 +201,13 @@ def _range(name: str, default: tuple[float, float], text: str):
 @click.option("--batch-size", type=int, default=4, show_default=True, help="Source images decoded and depth-estimated together. Does not change the output.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Threads for decoding, inpainting, verification and writing, overlapped with the GPU/Warp work. Does not change the output.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Run seed; each image's draws come from (seed, hash of its id), so the output does not depend on order or batching.")
+@click.option("--licence", "licence", multiple=True, metavar="STAGE=SPDX", help="Declare the licence of a stage's weights for PROVENANCE.md (repeatable; stages: depth, inpaint, verify, ir, normal, depth_image, event), e.g. --licence inpaint=CreativeML-OpenRAIL-M. Stages without weights default to the project's Apache-2.0; others are 'undeclared'.")
+@click.option("--exclude", type=click.Path(dir_okay=False), default=None, help="File of inputs to skip, one a line: paths (relative to INPUT or absolute), sha256:HEX of the file, or phash:HEX (perceptual, within 10 bits). Skips are logged in failures.jsonl (stage 'exclude').")
+@click.option("--shard", default=None, metavar="I/N", help="Render only shard I (0-based) of N, into OUT/shard-I-of-N/; a sample's shard is a hash of its id (docs/SCALING.md). Join shards with 'anymatch-warp merge OUT'.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True, help="local: threads in this process; ray: worker actors on a Ray cluster (pip install 'anymatch-warp[ray]'). Does not change the output.")
+@click.option("--ray-address", default=None, help="Ray cluster to join ('auto' or HOST:PORT); default: start a local Ray on this machine.")
+@click.option("--ray-workers", type=int, default=0, show_default=True, help="Ray worker actors (0: one per GPU on GPU runs, else one per CPU).")
+@click.option("--ray-gpus-per-worker", type=float, default=1.0, show_default=True, help="GPUs reserved per Ray worker on GPU runs (0.5 puts two workers on a GPU).")
 @click.option("--overwrite", is_flag=True, default=False, help="Replace a dataset in OUT made with a different config (default: refuse). A rerun with the same config resumes.")
 @click.option("-v", "--verbose", is_flag=True, default=False, help="Tracebacks for failures and errors.")
 @click.pass_context
@@ -235,6 +243,10 @@ def render(ctx: click.Context, input_spec: str, out: Path, config_file: str | No
             given = ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT, None)
             if given or name not in values:
                 values[name] = options[name]
+        if options["licence"]:
+            from anymatch_warp.pipeline.provenance import parse_licences
+
+            values["licences"] = {**dict(values.get("licences") or {}), **parse_licences(options["licence"])}
         config = RenderConfig.from_dict(values)
         renderer = Renderer(input_spec, out, config, overwrite=overwrite, on_failure=console.failure,
                             on_progress=console.progress, verbose=verbose)
@@ -256,13 +268,259 @@ def render(ctx: click.Context, input_spec: str, out: Path, config_file: str | No
         fail(EXIT_USAGE, str(exc))
         return
     console.progress(result.stats, final=True)
+    out = renderer.out  # OUT/shard-i-of-N with --shard
     console.summary(result, out)
     from anymatch_warp.pipeline.writer import read_manifest
 
+    if result.stats.images_total == 0 and result.inputs_total > 0:
+        console.line(f"shard {config.shard} holds none of the {result.inputs_total} inputs; nothing to do")
+        return
     if result.stats.images_total == 0:
         fail(EXIT_NOTHING, f"{input_spec}: no images found")
     if not read_manifest(out) and result.stats.failures:
         fail(EXIT_NOTHING, "no pair was written; see failures.jsonl")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("shard_dirs", nargs=-1, type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--mode", type=click.Choice(["move", "copy", "link"]), default="move", show_default=True, help="move the pair folders out of the shards (a rename), copy them, or hard-link their files (same file system).")
+@click.pass_context
+def merge(ctx: click.Context, out: Path, shard_dirs: tuple[Path, ...], mode: str) -> None:
+    """Merge shard datasets into OUT: manifests, pair folders, discarded and failure rows, provenance.
+
+    SHARD_DIRS default to OUT/shard-*-of-N/ (what render --shard I/N writes). Shards must share one
+    config (and N); a pair found twice must be byte-identical. A killed merge can be rerun.
+    Exit codes: 0 merged; 1 shards are missing (merged anyway); 2 refused (mixed configs,
+    conflicting duplicates, not a dataset).
+    """
+    from anymatch_warp.pipeline.shards import find_shard_folders, merge_datasets
+
+    console = Console()
+    sources = list(shard_dirs) or find_shard_folders(out)
+    try:
+        res = merge_datasets(out, sources, mode=mode)
+    except AnymatchError as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    console.line(f"anymatch-warp merge → {out}: {res.pairs} pairs from {len(res.sources)} shards "
+                 f"({res.duplicates} identical duplicates skipped, {res.discarded} discarded rows, {res.failures} failure rows)")
+    if res.missing_shards:
+        console.line(f"warning: shards missing: {res.missing_shards}; run them, then merge again")
+        ctx.exit(EXIT_NOTHING)
+
+
+@cli.command()
+@click.argument("split_a", type=click.Path(exists=True, path_type=Path))
+@click.argument("split_b", type=click.Path(exists=True, path_type=Path))
+@click.option("--threshold", type=click.IntRange(0, 64), default=10, show_default=True, help="Largest pHash Hamming distance (bits of 64) counted as the same photo.")
+@click.option("--write-exclude", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write split B's colliding images as phash: lines, for render --exclude.")
+@click.pass_context
+def leakage(ctx: click.Context, split_a: Path, split_b: Path, threshold: int, write_exclude: Path | None) -> None:
+    """Report source images of SPLIT_A that also appear in SPLIT_B, by perceptual hash (pHash).
+
+    Each split is a dataset folder (its samples' image0.png) or a folder of photos (their centre
+    square crops). Exit codes: 0 no collision; 1 collisions found (listed on stderr); 2 bad input.
+    """
+    from anymatch_warp.pipeline.leakage import check_leakage, exclude_lines
+
+    console = Console()
+    try:
+        collisions, unreadable, (na, nb) = check_leakage(split_a, split_b, threshold=threshold)
+    except AnymatchError as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    for exc in unreadable:
+        console.line(f"skipped {exc}")
+    for c in collisions:
+        console.line(f"collision ({c.distance} bits): {c.a.name} [{c.a.path}] ~ {c.b.name} [{c.b.path}]")
+    console.line(f"anymatch-warp leakage: {na} images in {split_a}, {nb} in {split_b}, "
+                 f"{len(collisions)} collisions within {threshold} bits")
+    if write_exclude is not None:
+        write_exclude.write_text("".join(line + "\n" for line in exclude_lines(collisions)))
+    if collisions:
+        ctx.exit(EXIT_NOTHING)
+
+
+def _every_tenth(console: Console, verb: str):
+    """A per-pair callback printing ``verb i/n`` about ten times per run (and at the end)."""
+
+    def report(i: int, n: int, name: str) -> None:
+        if i == n or i % max(1, n // 10) == 0:
+            console.line(f"{verb} {i}/{n} ({name})")
+
+    return report
+
+
+def _matcher_options(matcher: str, weights: str | None, command: str | None, pairs: tuple[str, ...]) -> dict:
+    import yaml
+
+    options: dict[str, Any] = {}
+    for item in pairs:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--matcher-option: expected KEY=VALUE, got {item!r}")
+        options[key.strip()] = yaml.safe_load(value) if value.strip() else value
+    if weights is not None:
+        options["weights"] = weights
+    if command is not None:
+        if matcher != "command":
+            raise ConfigError("--matcher-command is for --matcher command")
+        options["command"] = command
+    return options
+
+
+@cli.command("eval")
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--pairs", default=None, help="Comma-separated groups to evaluate, e.g. ir-rgb,depth-rgb (dataset: MOD-rgb with MOD in rgb, ir, depth, normal, event; homography folder: its subfolder names). Default: every group present.")
+@click.option("--matcher", type=click.Choice(["sift", "dis", "loftr", "roma", "command"]), default="sift", show_default=True, help="Matcher backend (the same protocol as render's verification).")
+@click.option("--matcher-weights", type=click.Path(), default=None, help="Local weights file of loftr/roma.")
+@click.option("--matcher-command", default=None, help="For --matcher command: a template with {image0}, {image1} and {output} (a matches file, see docs/EVALUATION.md).")
+@click.option("--matcher-option", "matcher_option", multiple=True, metavar="KEY=VALUE", help="Any other matcher option (repeatable), e.g. dinov2_weights=PATH, ratio=0.75, long_side=840.")
+@click.option("--ransac-px", type=float, default=1.5, show_default=True, help="Essential-matrix RANSAC threshold in pixels (divided by the mean focal length); the same for every method.")
+@click.option("--ransac-conf", type=float, default=0.99999, show_default=True, help="Essential-matrix RANSAC confidence.")
+@click.option("--homography-ransac-px", type=float, default=3.0, show_default=True, help="cv2.findHomography RANSAC threshold in pixels.")
+@click.option("--warp", type=click.Choice(["0", "1"]), default="1", show_default=True, help="Homography pairs: which image gets the random homography (1: DIODE protocol, 0: DSEC).")
+@click.option("--include-rejected", is_flag=True, default=False, help="Also evaluate dataset pairs with kept=false.")
+@click.option("--export", "export_dir", type=click.Path(file_okay=False, path_type=Path), default=None, help="Folder of the exported matches (default DATASET/eval/MATCHER for a dataset, DATASET-eval/MATCHER beside a homography folder).")
+@click.option("--score-only", is_flag=True, default=False, help="Do not run the matcher: score the matches already exported.")
+@click.option("--rematch", is_flag=True, default=False, help="Run the matcher on every pair again, replacing the export (default: reuse finished pairs).")
+@click.option("--out", "out_json", type=click.Path(dir_okay=False, path_type=Path), default=None, help="JSON results file (default EXPORT/results.json).")
+@click.option("-v", "--verbose", is_flag=True, default=False, help="Tracebacks for errors.")
+@click.pass_context
+def eval_command(ctx: click.Context, dataset: Path, pairs: str | None, matcher: str, matcher_weights: str | None,
+                 matcher_command: str | None, matcher_option: tuple[str, ...], ransac_px: float, ransac_conf: float,
+                 homography_ransac_px: float, warp: str, include_rejected: bool, export_dir: Path | None,
+                 score_only: bool, rematch: bool, out_json: Path | None, verbose: bool) -> None:
+    """Evaluate a matcher on DATASET with the paper's protocol (docs/EVALUATION.md).
+
+    DATASET is an anymatch-warp dataset folder (pose pairs: image0 of each modality against the
+    RGB novel view; AUC of the pose error at 5/10/20 degrees) or a folder of pixel-aligned
+    NAME_a/NAME_b images (homography pairs; AUC of the max and the mean corner error at 3/5/10
+    px). Both report PCK@1/3/5 px against the dense ground truth. Matches are exported first
+    (one .npz per pair), then scored; a table per modality pair goes to stdout, the JSON to --out.
+
+    Exit codes: 0 done; 2 bad usage, input or model.
+    """
+    from anymatch_warp.pipeline.evaluate import EvalConfig, format_table, is_dataset, parse_pairs, score_exports, export_matches
+    from anymatch_warp.pipeline.matchers import make_matcher
+    from anymatch_warp.pipeline.writer import to_json
+
+    console = Console(verbose=verbose)
+    try:
+        config = EvalConfig(pairs=parse_pairs(pairs), ransac_px=ransac_px, ransac_conf=ransac_conf,
+                            homography_ransac_px=homography_ransac_px, warp=int(warp), kept_only=not include_rejected)
+        if export_dir is None:
+            export_dir = (dataset / "eval" / matcher) if is_dataset(dataset) else dataset.parent / f"{dataset.name}-eval" / matcher
+        if not score_only:
+            options = _matcher_options(matcher, matcher_weights, matcher_command, matcher_option)
+            summary = export_matches(dataset, make_matcher(matcher, **options), export_dir, config,
+                                     matcher_options=options, rematch=rematch, on_pair=_every_tenth(console, "matched"))
+            console.line(f"exported matches → {export_dir} ({summary.matched} matched, {summary.reused} reused)")
+        result = score_exports(dataset, export_dir, config)
+    except AnymatchError as exc:
+        if verbose:
+            console.line(traceback.format_exc().rstrip())
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    out_json = out_json if out_json is not None else export_dir / "results.json"
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(to_json(result.to_dict(), indent=2) + "\n")
+    click.echo(format_table(result), nl=False)
+    console.line(f"results → {out_json}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--rows", type=click.IntRange(1), default=8, show_default=True, help="Pairs shown (spread evenly over the dataset).")
+@click.option("--tile", type=click.IntRange(16), default=160, show_default=True, help="Side of each image tile in pixels.")
+@click.option("--lines", type=click.IntRange(0), default=24, show_default=True, help="Ground-truth correspondences drawn per pair.")
+@click.option("--out", "sheet", type=click.Path(dir_okay=False, path_type=Path), default=None, help="PNG to write (default OUT/preview.png).")
+@click.pass_context
+def preview(ctx: click.Context, out: Path, rows: int, tile: int, lines: int, sheet: Path | None) -> None:
+    """Write a contact sheet of OUT: one row per pair (input, novel view raw and inpainted, IR,
+    normal, depth, event), ground-truth correspondences as lines, PCK and overlap in the label.
+
+    Exit codes: 0 written; 2 bad input.
+    """
+    from anymatch_warp.pipeline.pictures import write_sheet
+
+    console = Console()
+    try:
+        path = write_sheet(out, sheet if sheet is not None else out / "preview.png", rows=rows, tile=tile, lines=lines)
+    except (AnymatchError, OSError) as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    console.line(f"preview → {path}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", "folder", type=click.Path(file_okay=False, path_type=Path), default=None, help="Folder of the PNG plots (default OUT/stats).")
+@click.pass_context
+def stats(ctx: click.Context, out: Path, folder: Path | None) -> None:
+    """Histograms of PCK and overlap (both directions), pair outcomes and kept ratio, pairs per
+    backend: PNG plots (pck.png, overlap.png, kept.png, backends.png) and a table on stdout.
+
+    Exit codes: 0 written; 2 bad input.
+    """
+    from anymatch_warp.pipeline.pictures import dataset_stats, format_stats, write_stat_plots
+
+    console = Console()
+    try:
+        s = dataset_stats(out)
+        paths = write_stat_plots(s, folder if folder is not None else out / "stats")
+    except (AnymatchError, OSError) as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    click.echo(format_stats(s), nl=False)
+    console.line(f"plots → {paths[0].parent} ({', '.join(p.name for p in paths)})")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--tolerance", type=float, default=1e-2, show_default=True, help="Largest reprojection error (pixels) a pair may have.")
+@click.option("--depth-tolerance", type=float, default=1e-4, show_default=True, help="Largest relative disagreement of depth1's points with view 0's surface.")
+@click.pass_context
+def verify(ctx: click.Context, out: Path, tolerance: float, depth_tolerance: float) -> None:
+    """Re-check every pair's ground truth of OUT from its files alone: depth1 reprojected through
+    K1, T_1to0, K0 against corr1to0; depth0 projected through K0, T_0to1, K1 against corr0to1;
+    depth consistency; masks and NaN patterns. One line per pair on stdout, worst errors overall.
+
+    Exit codes: 0 every pair within tolerance; 1 some pair is not (named on stderr); 2 bad input.
+    """
+    from anymatch_warp.pipeline.checks import check_dataset, validate_tolerances
+
+    console = Console()
+    try:
+        validate_tolerances(tolerance, depth_tolerance)
+        checks = check_dataset(out)
+    except AnymatchError as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    width = max(len(c.pair_id) for c in checks)
+    click.echo(f"{'pair':<{width}}  {'corr1to0 px':>12}  {'corr0to1 px':>12}  {'depth rel':>10}  status")
+    failed = []
+    for c in checks:
+        ok = c.passed(tolerance, depth_tolerance)
+        click.echo(f"{c.pair_id:<{width}}  {c.corr1to0_px:>12.3g}  {c.corr0to1_px:>12.3g}  {c.depth_rel:>10.3g}  {'ok' if ok else 'FAIL'}")
+        if not ok:
+            failed.append(c)
+            why = "; ".join(c.problems) or (f"reprojection error {c.worst_px:.3g} px > {tolerance:g}" if c.worst_px > tolerance
+                                             else f"depth disagreement {c.depth_rel:.3g} > {depth_tolerance:g}")
+            console.line(f"FAIL {c.pair_id}: {why}")
+    worst = max(checks, key=lambda c: c.worst_px)
+    click.echo(f"worst reprojection error {worst.worst_px:.3g} px ({worst.pair_id}); "
+               f"worst depth disagreement {max(c.depth_rel for c in checks):.3g}; "
+               f"{len(checks) - len(failed)}/{len(checks)} pairs within tolerance")
+    if failed:
+        ctx.exit(EXIT_NOTHING)
 
 
 def main(argv: list[str] | None = None) -> None:

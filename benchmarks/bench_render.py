@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="auto")
     args = parser.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from anymatch_warp.pipeline.render import RenderConfig, Renderer
 
     config = RenderConfig(size=args.size, pairs_per_image=args.pairs_per_image, workers=args.workers, device=args.device)

@@ -27,7 +27,6 @@ from typing import Any, Callable, Literal, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from anymatch_warp.config import config_from_dict  # noqa: F401  (re-exported for older imports)
 from anymatch_warp.errors import ConfigError, ModelError, ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -18,6 +18,10 @@ depend on batch size, worker count or order. Decoding runs ahead in a thread poo
 of each image run in the pool too (OpenCV and file writes release the GIL), overlapping with
 the next image's Warp work.
 
+Where it runs: ``Renderer.start`` (discovery, ``exclude`` list, ``shard``, OUT, config.json),
+then ``Renderer.execute`` in this process, or the same ``execute`` inside Ray worker actors
+(``executor="ray"``, ``ray_executor.py``), then ``Renderer.finish`` (provenance.json).
+
 Ground truth as written: ``valid1`` is the rendered mask minus the inpainted (dilated) holes;
 ``corr1to0`` is NaN and ``depth1`` is 0 outside ``valid1``; ``visible0`` is cleared where the
 view-0 pixel lands on an inpainted view-1 pixel. The renderer's geometric overlaps are written.
@@ -33,22 +37,27 @@ import threading
 import time
 import traceback
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
 from anymatch_warp.errors import AnymatchError, ConfigError, InputError, InvalidValueError, ModelError
-from anymatch_warp.pipeline.backends import config_from_dict, device_name, one_line_reason
+from anymatch_warp.config import config_from_dict
+from anymatch_warp.pipeline.backends import device_name, one_line_reason
 from anymatch_warp.pipeline.writer import FORMAT_VERSION, DatasetWriter, PairFiles
 
 MODALITIES = ("ir", "depth", "normal", "event")
 DIFFICULTIES = ("easy", "paper", "hard")
 STAGES = ("decode", "depth", "views", "inpaint", "modalities", "verify", "write")
 
-# Options that do not change a single written byte: a rerun may change them freely.
-RUN_ONLY_OPTIONS = ("batch_size", "workers", "device", "overwrite", "verbose")
+# Options that do not change a single written byte: a rerun may change them freely. ``exclude``
+# and ``shard`` choose which inputs are rendered, not what a pair holds, so they are run options
+# too (recorded in config.json's ``run`` and in provenance.json).
+RUN_ONLY_OPTIONS = ("batch_size", "workers", "device", "overwrite", "verbose", "licences", "exclude", "shard",
+                    "executor", "ray_address", "ray_workers", "ray_gpus_per_worker")
+EXECUTORS = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -87,6 +96,14 @@ class RenderConfig:
         batch_size: source images decoded and depth-estimated together.
         workers: threads for decoding, inpainting, verification and writing.
         seed: run seed.
+        licences: stage → SPDX id of the licence the user declares for that stage's weights
+            (``provenance.py``; stages without weights default to the project's Apache-2.0).
+        exclude: a file of paths / image hashes to skip at discovery (``leakage.read_exclude_list``).
+        shard: ``"i/N"``: render only shard i (0-based) of N into OUT/shard-i-of-N/ (``shards.py``).
+        executor: ``local`` (threads in this process) or ``ray`` (``ray_executor.py``).
+        ray_address: a Ray cluster to join (``auto`` or ``HOST:PORT``); None starts a local Ray.
+        ray_workers: Ray worker actors; 0 = one per GPU (GPU runs) or per CPU of the cluster.
+        ray_gpus_per_worker: GPUs reserved per actor on GPU runs (0.5 packs two actors a GPU).
     """
 
     size: int = 512
@@ -122,6 +139,13 @@ class RenderConfig:
     batch_size: int = 4
     workers: int = 2
     seed: int = 0
+    licences: Mapping[str, str] = field(default_factory=dict)
+    exclude: str | None = None
+    shard: str | None = None
+    executor: str = "local"
+    ray_address: str | None = None
+    ray_workers: int = 0
+    ray_gpus_per_worker: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("size", "pairs_per_image", "batch_size", "workers", "max_pixels"):
@@ -153,6 +177,18 @@ class RenderConfig:
             if len(tuple(value)) != 2:
                 raise ConfigError(f"{name}: expected two numbers (low, high), got {value!r}")
             object.__setattr__(self, name, tuple(float(v) for v in value))
+        from anymatch_warp.pipeline.provenance import check_licences
+        from anymatch_warp.pipeline.shards import parse_shard
+
+        object.__setattr__(self, "licences", check_licences(self.licences))
+        if self.shard is not None:
+            parse_shard(self.shard)
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"executor: expected one of {list(EXECUTORS)}, got {self.executor!r}")
+        if not isinstance(self.ray_workers, (int, np.integer)) or self.ray_workers < 0:
+            raise ConfigError(f"ray_workers: expected an integer >= 0 (0 = automatic), got {self.ray_workers!r}")
+        if not isinstance(self.ray_gpus_per_worker, (int, float)) or not 0 < self.ray_gpus_per_worker <= 8:
+            raise ConfigError(f"ray_gpus_per_worker: expected a number in (0, 8], got {self.ray_gpus_per_worker!r}")
         # Stage configs validate their own values now, not in the middle of a run.
         self.view_ranges(), self.inpaint_config(), self.verify_config()
 
@@ -384,8 +420,12 @@ class RunStats:
     images_total / images_done: source images to process / processed (including skipped ones);
     images_resumed: images whose pairs were all finished by an earlier run.
     pairs_written, kept, rejected (SGCV, written or not), filtered (overlap), skipped (already
-    finished), failures; stage_seconds: summed wall time per stage over all threads.
+    finished), failures, excluded (inputs on the ``exclude`` list); stage_seconds: summed wall
+    time per stage over all threads.
     """
+
+    COUNTERS = ("images_total", "images_done", "images_resumed", "pairs_written", "kept", "rejected", "filtered",
+                "skipped", "failures", "excluded")
 
     images_total: int = 0
     images_done: int = 0
@@ -396,6 +436,7 @@ class RunStats:
     filtered: int = 0
     skipped: int = 0
     failures: int = 0
+    excluded: int = 0
     started: float = field(default_factory=time.perf_counter)
     stage_seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -408,6 +449,21 @@ class RunStats:
         with self.lock:
             for k, v in counts.items():
                 setattr(self, k, getattr(self, k) + v)
+
+    def counters(self) -> dict:
+        """The counters and stage times as a plain (picklable) dict."""
+        with self.lock:
+            return {k: getattr(self, k) for k in self.COUNTERS} | {"stage_seconds": dict(self.stage_seconds)}
+
+    def add(self, counters: Mapping[str, Any]) -> None:
+        """Add another worker's :meth:`counters` (its images_total/resumed/skipped are ignored:
+        the driver counts those once)."""
+        with self.lock:
+            for k in self.COUNTERS:
+                if k not in ("images_total", "images_resumed", "skipped"):
+                    setattr(self, k, getattr(self, k) + counters.get(k, 0))
+            for stage, sec in counters.get("stage_seconds", {}).items():
+                self.stage_seconds[stage] = self.stage_seconds.get(stage, 0.0) + sec
 
     @property
     def elapsed(self) -> float:
@@ -430,12 +486,36 @@ class _timed:
 
 
 @dataclass
+class Job:
+    """A started run (:meth:`Renderer.start`): what is left to do and with what.
+
+    items: every work item of this run (after exclusion and sharding); inputs_total: the
+    number of inputs before sharding; todo: the items with an unfinished pair; depth_mode: as
+    :func:`discover`; record: the config.json record; inputs_sha256 / shard_inputs_sha256:
+    hashes of the sorted sample ids of the whole input list and of this shard's
+    (``provenance.input_list_sha256``); weights: ``provenance.weights_records``.
+    """
+
+    items: list[WorkItem]
+    inputs_total: int
+    todo: list[WorkItem]
+    backends: "Backends"
+    depth_mode: str
+    record: dict
+    inputs_sha256: str
+    shard_inputs_sha256: str
+    weights: dict
+
+
+@dataclass
 class RenderResult:
-    """What a run did: its stats, the failures (source, stage, reason) and the config record."""
+    """What a run did: its stats, the failures (source, stage, reason), the config record and
+    the number of inputs before sharding (``stats.images_total`` counts this shard's)."""
 
     stats: RunStats
     failures: list[tuple[str, str, str]]
     record: dict
+    inputs_total: int = 0
 
 
 class Renderer:
@@ -449,13 +529,22 @@ class Renderer:
         on_progress: called with the RunStats after every image (from the main thread).
         on_failure: called with (source, stage, reason) for every failure, as it happens.
         verbose: failures keep their traceback (passed to ``on_failure`` reasons).
+        writer: the writer of the pairs (default ``DatasetWriter(out)``; a Ray worker passes one
+            that writes pair folders and hands the rows back to the driver).
+
+    With ``config.shard = "i/N"`` the run writes into ``out/shard-i-of-N/`` (``self.out``).
     """
 
     def __init__(self, input_spec: str, out: str | Path, config: RenderConfig, *, overwrite: bool = False,
                  on_progress: Callable[[RunStats], None] | None = None,
-                 on_failure: Callable[[str, str, str], None] | None = None, verbose: bool = False):
+                 on_failure: Callable[[str, str, str], None] | None = None, verbose: bool = False,
+                 writer: DatasetWriter | None = None):
+        from anymatch_warp.pipeline.shards import parse_shard, shard_folder
+
         self.input_spec, self.config, self.overwrite = str(input_spec), config, overwrite
-        self.writer = DatasetWriter(out)
+        self.shard = parse_shard(config.shard) if config.shard else None
+        self.out = shard_folder(out, *self.shard) if self.shard else Path(out)
+        self.writer = writer if writer is not None else DatasetWriter(self.out)
         self.on_progress = on_progress or (lambda s: None)
         self.on_failure = on_failure or (lambda *a: None)
         self.verbose = verbose
@@ -479,10 +568,45 @@ class Renderer:
         self.on_failure(source, stage, reason)
 
     def run(self) -> RenderResult:
-        """Do the job. Raises ConfigError/NoDepthSource/InputError (bad INPUT or options) and
-        ModelError (a backend's model file), after logging the latter in failures.jsonl."""
+        """Do the job: :meth:`start`, :meth:`execute` (here or on Ray), :meth:`finish`. Raises
+        ConfigError/NoDepthSource/InputError (bad INPUT or options) and ModelError (a backend's
+        model file), after logging the latter in failures.jsonl. provenance.json is written at
+        the end, also when the run is interrupted."""
+        if self.config.executor == "ray":
+            from anymatch_warp.pipeline.ray_executor import import_ray
+
+            import_ray()  # no Ray: say so before OUT is touched
+        job = self.start()
+        status = "interrupted"
+        try:
+            if self.config.executor == "ray":
+                from anymatch_warp.pipeline.ray_executor import RayExecutor
+
+                RayExecutor(self).execute(job)
+            else:
+                self.execute(job.todo, job.backends)
+            status = "complete"
+        finally:
+            self.finish(job, status)
+        return RenderResult(self.stats, list(self.failures), job.record, job.inputs_total)
+
+    def start(self) -> Job:
+        """Discover INPUT, apply the exclude list and the shard, open OUT (resume or refuse),
+        load the backends, write config.json. Raises as :meth:`run`."""
+        from anymatch_warp.pipeline.leakage import apply_exclusions, read_exclude_list
+        from anymatch_warp.pipeline.provenance import input_list_sha256, weights_records
+        from anymatch_warp.pipeline.shards import select_shard
+
         cfg = self.config
         items, discovery_failures, depth_mode = discover(self.input_spec, cfg)
+        excluded = []
+        if cfg.exclude:
+            items, excluded = apply_exclusions(items, read_exclude_list(cfg.exclude), self.input_spec,
+                                               max_pixels=cfg.max_pixels)
+        inputs_sha256 = input_list_sha256(w.key for w in items)
+        n_inputs = len(items)
+        if self.shard:
+            items = select_shard(items, *self.shard)
         done = self.writer.open(cfg.output_options(), overwrite=self.overwrite)
         try:
             backends = load_backends(cfg, depth_mode)
@@ -493,18 +617,29 @@ class Renderer:
             "format_version": FORMAT_VERSION,
             "input": self.input_spec,
             "config": cfg.output_options(),
-            "run": {k: getattr(cfg, k) for k in ("batch_size", "workers")} | {"device": self.device},
+            "run": {k: getattr(cfg, k) for k in ("batch_size", "workers", "executor", "exclude")}
+            | {"device": self.device, "shard": list(self.shard) if self.shard else None},
             "backends": backends.names,
             "versions": package_versions(),
         }
         self.writer.write_config(record)
         for exc in discovery_failures:
             self._fail(exc.path, "discover", exc)
+        for work, reason in excluded:  # not failures: the user asked for it (counted apart)
+            self.writer.record_failure(work.source, "exclude", reason)
+            self.stats.bump(excluded=1)
         n = cfg.pairs_per_image
         todo = [w for w in items if any(pair_id(w.key, v) not in done for v in range(n))]
         self.stats.images_total = len(items)
         self.stats.images_done = self.stats.images_resumed = len(items) - len(todo)
         self.stats.skipped = sum(1 for w in items for v in range(n) if pair_id(w.key, v) in done)
+        return Job(items, n_inputs, todo, backends, depth_mode, record, inputs_sha256,
+                   input_list_sha256(w.key for w in items), weights_records(cfg, depth_mode))
+
+    def execute(self, todo: list[WorkItem], backends: Backends) -> None:
+        """Render ``todo`` with this process's thread pool (the per-image pipeline of the module
+        docstring); pairs are written as they finish, failures logged."""
+        cfg = self.config
         with ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="anymatch") as pool:
             pending: list[Future] = []
             try:
@@ -516,7 +651,16 @@ class Renderer:
                 for f in pending:
                     f.cancel()
                 raise
-        return RenderResult(self.stats, list(self.failures), record)
+
+    def finish(self, job: Job, status: str) -> dict:
+        """Write OUT/provenance.json and OUT/PROVENANCE.md (counts read from OUT's files)."""
+        from anymatch_warp.pipeline.provenance import build_provenance, write_provenance
+
+        prov = build_provenance(self.out, job.record, job.weights, self.config.licences,
+                                inputs_sha256=job.inputs_sha256, shard_inputs_sha256=job.shard_inputs_sha256,
+                                status=status, exclude=self.config.exclude)
+        write_provenance(self.out, prov)
+        return prov
 
     def _drain(self, pending: list[Future], keep: int) -> list[Future]:
         """Wait for finished pair jobs until at most ``keep`` are running; re-raise a kill."""

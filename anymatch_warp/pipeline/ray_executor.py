@@ -1,0 +1,236 @@
+"""``render --executor ray``: the render job on a Ray cluster (a laptop's local Ray or many nodes).
+
+Structure (docs/SCALING.md):
+
+* The driver (this process) discovers INPUT, applies the exclude list and the shard, opens OUT
+  (resume / refuse), writes config.json (``Renderer.start``), then cuts the unfinished work
+  into chunks of ``batch_size`` source images.
+* A pool of worker actors, one per GPU (``num_gpus = ray_gpus_per_worker``) on GPU runs, one per
+  CPU otherwise, each loading every backend once and running the whole per-image pipeline
+  (decode → depth (batched over the chunk) → views → inpaint → modalities → verify → write) with
+  the same code as the local executor (``Renderer.execute``), its decode/inpaint/verify/write
+  threads overlapping its GPU work. The stages are fused in one actor rather than spread over
+  separate stage pools because between stages a sample is many S×S arrays: moving them through
+  the object store would cost more than the stages that are not on the GPU.
+* Each actor writes its pairs' folders into OUT atomically (``.tmp/<pair_id>`` then a rename;
+  pair ids are unique, so writers never collide) and returns the manifest / discarded / failure
+  rows; the driver alone appends them, so there is one manifest and no concurrent appends
+  (network file systems do not make appends atomic).
+* Faults: a chunk whose actor dies (killed, out of memory, node lost) is requeued and redone
+  on a restarted or other actor; only the chunks in flight on that actor are lost. A chunk
+  that kills its worker ``max_attempts`` times is recorded as failed (stage ``worker``). Pair
+  folders a dead actor renamed into place without its rows reaching the driver are replaced
+  by the redo, or removed by the next run's ``DatasetWriter.open``; a rerun resumes as a local
+  one does.
+* Determinism: every sample draws from its own generator (``render.sample_rng``), so the files
+  are the same for any number of workers, GPUs or machines (tests/test_ray.py).
+
+The package (and INPUT, OUT, the weights) must be reachable at the same paths on every node
+(a shared file system); ``ray_address`` joins an existing cluster, None starts a local one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable
+
+from anymatch_warp.errors import ConfigError
+from anymatch_warp.pipeline.writer import DISCARDED, FAILURES, MANIFEST, DatasetWriter
+
+MAX_IN_FLIGHT_PER_WORKER = 2
+
+
+def import_ray():
+    """Import ray, or a ConfigError telling how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("executor ray: Ray is not installed; pip install 'anymatch-warp[ray]' (or 'ray>=2.9')") from None
+    return ray
+
+
+class RowCollector(DatasetWriter):
+    """A worker's writer: pair folders are written into OUT as by :class:`DatasetWriter`; the
+    manifest, discarded and failure rows are kept (``take``) for the driver to append."""
+
+    def __init__(self, out: str | Path):
+        super().__init__(out)
+        self.rows: list[tuple[str, dict]] = []
+
+    def _append(self, name: str, row) -> None:
+        with self._lock:
+            self.rows.append((name, dict(row)))
+
+    def take(self) -> list[tuple[str, dict]]:
+        with self._lock:
+            rows, self.rows = self.rows, []
+        return rows
+
+
+class RenderWorker:
+    """The body of a worker actor: loads the backends once, renders chunks of work items."""
+
+    def __init__(self, input_spec: str, out: str, config, depth_mode: str, verbose: bool = False):
+        import warp as wp
+
+        from anymatch_warp.pipeline.render import Renderer, load_backends
+
+        wp.config.log_level = wp.LOG_WARNING  # Warp's start-up lines would flood the driver's log
+        self.writer = RowCollector(out)
+        self.renderer = Renderer(input_spec, out, config, verbose=verbose, writer=self.writer)
+        self.backends = load_backends(config, depth_mode)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def process(self, items: list, finished: set[str]) -> dict:
+        """Render ``items`` (``render.WorkItem``s) skipping the pair ids in ``finished``.
+
+        Returns:
+            {"rows": [(file name, row)], "stats": RunStats.counters(), "failures": [(source, stage, reason)]}.
+        """
+        from anymatch_warp.pipeline.render import RunStats
+
+        r = self.renderer
+        self.writer.finished = set(finished)
+        r.stats, r.failures = RunStats(), []
+        r.execute(items, self.backends)
+        return {"rows": self.writer.take(), "stats": r.stats.counters(), "failures": list(r.failures)}
+
+
+@dataclasses.dataclass
+class _Chunk:
+    index: int
+    items: list
+    attempts: int = 0
+
+
+class RayExecutor:
+    """Runs a started :class:`~anymatch_warp.pipeline.render.Renderer` job on Ray.
+
+    Args:
+        renderer: the driver's renderer (its writer, stats and callbacks are used).
+        on_chunk_done: called as ``on_chunk_done(executor, chunk_index)`` after each chunk's
+            rows are written (tests use it to kill a worker mid-run).
+        max_attempts: tries per chunk before its items are recorded as failed.
+
+    Attributes after/while running: ``workers`` (actor handles), ``pids`` (their process ids at
+    start), ``in_flight`` (actor index → number of chunks running on it or queued there),
+    ``redone`` (chunks requeued after a worker died).
+    """
+
+    def __init__(self, renderer, *, on_chunk_done: Callable[["RayExecutor", int], None] | None = None,
+                 max_attempts: int = 3):
+        self.renderer = renderer
+        self.on_chunk_done = on_chunk_done or (lambda ex, i: None)
+        self.max_attempts = max_attempts
+        self.workers: list[Any] = []
+        self.pids: list[int] = []
+        self.in_flight: list[int] = []
+        self.redone = 0
+
+    def _plan(self, ray, n_chunks: int) -> tuple[int, dict, str]:
+        """(number of workers, actor options, the device the workers use)."""
+        cfg = self.renderer.config
+        resources = ray.cluster_resources()
+        gpus = float(resources.get("GPU", 0)) if cfg.device != "cpu" else 0.0
+        if cfg.device.startswith("cuda") and gpus == 0:
+            raise ConfigError(f"device {cfg.device}: the Ray cluster has no GPU")
+        use_gpu = gpus > 0
+        if cfg.ray_workers:
+            n = cfg.ray_workers
+        else:
+            n = int(gpus // cfg.ray_gpus_per_worker) if use_gpu else int(resources.get("CPU", 1))
+        n = max(1, min(n, n_chunks))
+        options = {"num_cpus": 1, "num_gpus": cfg.ray_gpus_per_worker if use_gpu else 0, "max_restarts": -1,
+                   "max_task_retries": 0}  # the driver retries chunks itself, to count and bound them
+        # Ray sets CUDA_VISIBLE_DEVICES per actor: its GPU is cuda:0 there.
+        return n, options, "cuda:0" if use_gpu else "cpu"
+
+    def execute(self, job) -> None:
+        """Render ``job.todo`` on Ray; returns when every chunk is written or failed."""
+        ray = import_ray()
+        r, cfg = self.renderer, self.renderer.config
+        if not job.todo:
+            return
+        started_here = not ray.is_initialized()
+        if started_here:
+            ray.init(address=cfg.ray_address, include_dashboard=False, log_to_driver=r.verbose,
+                     logging_level="WARNING", configure_logging=True)
+        try:
+            self._run(ray, job)
+        finally:
+            for w in self.workers:
+                ray.kill(w)
+            if started_here:
+                ray.shutdown()
+
+    def _run(self, ray, job) -> None:
+        from anymatch_warp.pipeline.render import pair_id
+
+        r, cfg = self.renderer, self.renderer.config
+        size = cfg.batch_size
+        queue = deque(_Chunk(i, job.todo[s : s + size]) for i, s in enumerate(range(0, len(job.todo), size)))
+        n, options, device = self._plan(ray, len(queue))
+        worker_config = dataclasses.replace(cfg, shard=None, device=device, executor="local")
+        actor = ray.remote(RenderWorker).options(**options)
+        self.workers = [actor.remote(r.input_spec, str(r.out), worker_config, job.depth_mode, r.verbose) for _ in range(n)]
+        # Ask each worker its pid now: later, the call would wait behind the worker's chunks.
+        # Waiting here also makes every worker load its backends before any work is queued.
+        self.pids = ray.get([w.pid.remote() for w in self.workers])
+        self.in_flight = [0] * n
+        running: dict[Any, tuple[int, _Chunk]] = {}
+        per_image = cfg.pairs_per_image
+
+        def submit(a: int) -> None:
+            chunk = queue.popleft()
+            ids = {pair_id(w.key, v) for w in chunk.items for v in range(per_image)}
+            running[self.workers[a].process.remote(chunk.items, ids & r.writer.finished)] = (a, chunk)
+            self.in_flight[a] += 1
+
+        while queue or running:
+            for a in range(n):
+                while queue and self.in_flight[a] < MAX_IN_FLIGHT_PER_WORKER:
+                    submit(a)
+            (ref,), _ = ray.wait(list(running), num_returns=1)
+            a, chunk = running.pop(ref)
+            self.in_flight[a] -= 1
+            try:
+                result = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
+                chunk.attempts += 1
+                if chunk.attempts < self.max_attempts:
+                    self.redone += 1
+                    queue.appendleft(chunk)  # redo it first: it is the oldest work
+                else:
+                    self._fail_chunk(chunk, exc)
+                continue
+            except ray.exceptions.RayTaskError as exc:
+                raise exc.as_instanceof_cause() from None  # a bug in the stages: as the local executor would
+            self._absorb(result)
+            self.on_chunk_done(self, chunk.index)
+
+    def _absorb(self, result: dict) -> None:
+        r = self.renderer
+        for name, row in result["rows"]:
+            r.writer._append(name, row)  # the driver is the only appender of OUT's row files
+            if name in (MANIFEST, DISCARDED):
+                r.writer.finished.add(row["pair_id"])
+        r.stats.add(result["stats"])
+        for source, stage, reason in result["failures"]:
+            r.failures.append((source, stage, reason))
+            r.on_failure(source, stage, reason)
+        r.on_progress(r.stats)
+
+    def _fail_chunk(self, chunk: _Chunk, exc: BaseException) -> None:
+        r = self.renderer
+        reason = f"the Ray worker died {chunk.attempts} times on this batch ({type(exc).__name__})"
+        for w in chunk.items:
+            r.writer._append(FAILURES, {"source": str(w.source), "stage": "worker", "reason": reason})
+            r.failures.append((w.source, "worker", reason))
+            r.on_failure(w.source, "worker", reason)
+            r.stats.bump(failures=1, images_done=1)
+        r.on_progress(r.stats)

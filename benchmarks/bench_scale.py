@@ -1,0 +1,144 @@
+"""Render throughput against the number of workers: the local executor and Ray with 1, 2, ... workers.
+
+CPU mode (default): ``demo:N`` on the CPU, the local executor, then ``--executor ray`` with each
+worker count of ``--workers-list`` (one CPU per Ray worker), each after a warm-up so Warp's
+kernel compilation is not counted (Ray's start and the workers' backend loading are: they are
+part of a run). Prints pairs/s per configuration and the speed-up over one Ray worker.
+
+GPU mode (``--gpu``, for a GPU machine): the same with ``--device cuda`` and one Ray worker per
+GPU (``--workers-list`` counts GPUs), sampling ``nvidia-smi`` every 0.5 s to report the mean GPU
+utilisation and the peak memory of each run. ``--inpaint sd2 --inpaint-weights DIR`` and
+``--matcher roma --matcher-weights FILE`` measure the paper's configuration when the weights are
+on the machine.
+
+    python benchmarks/bench_scale.py --images 8 --workers-list 1 2
+    python benchmarks/bench_scale.py --gpu --images 64 --workers-list 1 2 4 8 --size 512
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+class GpuSampler:
+    """Samples ``nvidia-smi`` utilisation (%) and memory (MiB) of every GPU in a thread."""
+
+    def __init__(self, interval_s: float = 0.5):
+        self.interval_s, self.samples, self._stop = interval_s, [], threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                text = subprocess.run(["nvidia-smi", "--query-gpu=utilization.gpu,memory.used", "--format=csv,noheader,nounits"],
+                                      capture_output=True, text=True, timeout=5).stdout
+                self.samples.append([tuple(float(v) for v in line.split(",")) for line in text.strip().splitlines()])
+            except (OSError, ValueError, subprocess.TimeoutExpired):
+                pass
+            self._stop.wait(self.interval_s)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def summary(self, gpus: int) -> str:
+        if not self.samples:
+            return "no nvidia-smi samples"
+        used = [s[:gpus] for s in self.samples if len(s) >= gpus]
+        util = sum(u for s in used for u, _ in s) / max(1, sum(len(s) for s in used))
+        mem = max(m for s in used for _, m in s)
+        return f"GPU util {util:5.1f}% (mean over {gpus} GPU, {len(used)} samples)  peak mem {mem / 1024:.1f} GiB"
+
+
+def run_once(spec: str, out: Path, config, gpus: int | None) -> tuple[float, object, str]:
+    from anymatch_warp.pipeline.render import Renderer
+
+    t = time.perf_counter()
+    if gpus:
+        with GpuSampler() as sampler:
+            result = Renderer(spec, out, config).run()
+        extra = sampler.summary(gpus)
+    else:
+        result = Renderer(spec, out, config).run()
+        extra = ""
+    return time.perf_counter() - t, result, extra
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=8)
+    parser.add_argument("--size", type=int, default=256)
+    parser.add_argument("--pairs-per-image", type=int, default=4)
+    parser.add_argument("--workers-list", type=int, nargs="+", default=[1, 2], help="Ray worker counts (GPUs with --gpu)")
+    parser.add_argument("--threads", type=int, default=2, help="threads per process (RenderConfig.workers)")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--gpu", action="store_true", help="device cuda, one Ray worker per GPU, nvidia-smi sampling")
+    parser.add_argument("--inpaint", default="opencv")
+    parser.add_argument("--inpaint-weights", default=None)
+    parser.add_argument("--matcher", default="dis")
+    parser.add_argument("--matcher-weights", default=None)
+    parser.add_argument("--no-local", action="store_true", help="skip the local-executor baseline")
+    args = parser.parse_args()
+
+    import ray
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from anymatch_warp.pipeline.render import RenderConfig
+
+    base = RenderConfig(size=args.size, pairs_per_image=args.pairs_per_image, workers=args.threads,
+                        batch_size=args.batch_size, device="cuda:0" if args.gpu else "cpu", inpaint=args.inpaint,
+                        inpaint_weights=args.inpaint_weights, matcher=args.matcher, matcher_weights=args.matcher_weights)
+    spec = f"demo:{args.images}"
+    tmp = Path(tempfile.mkdtemp(prefix="bench-scale-"))
+    rows = []
+    try:
+        from anymatch_warp.pipeline.render import Renderer
+
+        Renderer("demo:1", tmp / "warmup", base).run()  # Warp kernels compiled and cached for every process
+        if not args.no_local:
+            wall, result, extra = run_once(spec, tmp / "local", base, 1 if args.gpu else None)
+            rows.append(("local", 1, wall, result, extra))
+        ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False,
+                 **({} if args.gpu else {"num_cpus": max(args.workers_list)}))
+        for n in args.workers_list:
+            cfg = dataclasses.replace(base, executor="ray", ray_workers=n, device="auto" if args.gpu else "cpu")
+            wall, result, extra = run_once(spec, tmp / f"ray{n}", cfg, n if args.gpu else None)
+            rows.append(("ray", n, wall, result, extra))
+        ray.shutdown()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    unit = "GPUs" if args.gpu else "CPU workers"
+    print(f"demo:{args.images} at {args.size}², {args.pairs_per_image} pairs/image, inpaint {args.inpaint}, "
+          f"matcher {args.matcher}, {args.threads} threads/process, device {'cuda' if args.gpu else 'cpu'}")
+    print("pairs/s counts pairs processed (kept + rejected + filtered); wall time includes Ray's start and the workers' backend loading")
+    print(f"{'executor':<10}{unit:>12}{'wall s':>9}{'pairs':>7}{'written':>8}{'pairs/s':>9}{'speed-up':>10}")
+
+    def processed(result) -> int:
+        return result.stats.kept + result.stats.rejected + result.stats.filtered
+
+    one = next((processed(r[3]) / r[2] for r in rows if r[0] == "ray" and r[1] == 1), None)
+    for name, n, wall, result, extra in rows:
+        rate = processed(result) / wall
+        speed = f"{rate / one:.2f}x" if one else "-"
+        print(f"{name:<10}{n:>12}{wall:>9.2f}{processed(result):>7}{result.stats.pairs_written:>8}{rate:>9.2f}{speed:>10}  {extra}")
+    print("stage seconds of the last run (summed over threads and workers):")
+    last = rows[-1][3].stats
+    n_pairs = max(1, last.kept + last.rejected + last.filtered)
+    for stage, sec in last.stage_seconds.items():
+        print(f"  {stage:<12}{sec:>9.2f} s  {sec / n_pairs:>7.3f} s/pair")
+
+
+if __name__ == "__main__":
+    main()

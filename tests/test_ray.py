@@ -1,0 +1,123 @@
+"""``render --executor ray`` on a local Ray (2 CPUs): 1 and 2 workers write the same files as
+the local executor, a killed worker loses only its in-flight samples (redone), reruns resume.
+Skipped when ray is not installed (it is the optional extra ``anymatch-warp[ray]``)."""
+
+import importlib.util
+import json
+import os
+import re
+import signal
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from anymatch_warp.cli import cli
+from anymatch_warp.errors import ConfigError
+from anymatch_warp.pipeline.render import RenderConfig, Renderer
+from anymatch_warp.pipeline.writer import read_manifest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_shards import file_contents, sorted_rows  # noqa: E402  (one way to compare datasets)
+
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'anymatch-warp[ray]')")
+SMALL = ["--size", "48", "--pairs-per-image", "2", "--eta", "0", "--workers", "1", "--batch-size", "1",
+         "--modalities", "ir,depth,event"]
+N_DEMO = 4
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "out"
+    r = invoke("render", f"demo:{N_DEMO}", out, *SMALL)
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_without_ray_the_executor_says_how_to_install_it(monkeypatch, tmp_path):
+    from anymatch_warp.pipeline.ray_executor import import_ray
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail
+    with pytest.raises(ConfigError, match=r"pip install 'anymatch-warp\[ray\]'"):
+        import_ray()
+    r = invoke("render", "demo:1", tmp_path / "out", "--executor", "ray")
+    assert r.exit_code == 2 and "Ray is not installed" in r.output and not (tmp_path / "out").exists()
+    with pytest.raises(ConfigError, match="executor"):
+        RenderConfig(executor="dask")
+    with pytest.raises(ConfigError, match="ray_workers"):
+        RenderConfig(ray_workers=-1)
+    with pytest.raises(ConfigError, match="ray_gpus_per_worker"):
+        RenderConfig(ray_gpus_per_worker=0)
+    assert "executor" not in RenderConfig(executor="ray").output_options()
+
+
+@needs_ray
+@pytest.mark.parametrize("workers", [1, 2])
+def test_one_and_two_workers_write_the_local_executors_files(local_ray, reference, tmp_path, workers):
+    out = tmp_path / "ray"
+    r = invoke("render", f"demo:{N_DEMO}", out, *SMALL, "--executor", "ray", "--ray-workers", workers)
+    assert r.exit_code == 0, r.output
+    assert file_contents(out) == file_contents(reference)
+    assert sorted_rows(out) == sorted_rows(reference)
+    assert list((out / ".tmp").iterdir()) == []
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["counts"]["pairs"] == 2 * N_DEMO and prov["status"] == "complete"
+    assert json.loads((out / "config.json").read_text())["run"]["executor"] == "ray"
+
+
+@needs_ray
+def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, tmp_path):
+    from anymatch_warp.pipeline.ray_executor import RayExecutor
+
+    out = tmp_path / "kill"
+    config = RenderConfig(size=48, pairs_per_image=2, eta=0.0, workers=1, batch_size=1, modalities=("ir", "depth", "event"),
+                          executor="ray", ray_workers=2)
+    renderer = Renderer(f"demo:{N_DEMO}", out, config)
+    job = renderer.start()
+    killed = []
+
+    def kill_a_busy_worker(executor, chunk_index):
+        if killed:
+            return
+        busy = [a for a, n in enumerate(executor.in_flight) if n > 0]
+        pid = executor.pids[busy[0]]  # as the actor reported it at start
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    executor = RayExecutor(renderer, on_chunk_done=kill_a_busy_worker)
+    executor.execute(job)
+    renderer.finish(job, "complete")
+    assert killed and executor.redone >= 1
+    assert renderer.stats.failures == 0 and renderer.stats.pairs_written == 2 * N_DEMO  # redone, none lost twice
+    ids = [r["pair_id"] for r in read_manifest(out)]
+    assert len(ids) == len(set(ids)) == 2 * N_DEMO
+    assert file_contents(out) == file_contents(reference)
+    assert sorted_rows(out) == sorted_rows(reference)
+    assert list((out / ".tmp").iterdir()) == []
+    r = invoke("render", f"demo:{N_DEMO}", out, *SMALL, "--executor", "ray")  # a rerun has nothing left to do
+    assert r.exit_code == 0 and len(read_manifest(out)) == 2 * N_DEMO
+    assert re.search(r"already finished\s+(\d+)", r.output).group(1) == str(2 * N_DEMO)
+
+
+@needs_ray
+def test_ray_resumes_a_local_run(local_ray, reference, tmp_path):
+    out = tmp_path / "resume"
+    assert invoke("render", "demo:2", out, *SMALL).exit_code == 0
+    r = invoke("render", f"demo:{N_DEMO}", out, *SMALL, "--executor", "ray", "--ray-workers", "2", "--workers", "2")
+    assert r.exit_code == 0, r.output
+    assert file_contents(out) == file_contents(reference)
+    assert sorted_rows(out) == sorted_rows(reference)
+    assert re.search(r"already finished\s+(\d+)", r.output).group(1) == "4"  # demo:2's pairs, from the local run
