@@ -29,7 +29,7 @@ class Console:
     summary. The bar redraws in place on a TTY; elsewhere a plain line every ``interval`` s."""
 
     def __init__(self, *, verbose: bool = False, stream=None, interval: float = 10.0):
-        self.stream = stream if stream is not None else click.get_text_stream("stderr")
+        self.stream = stream if stream is not None else sys.stderr
         self.verbose = verbose
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.interval = interval
