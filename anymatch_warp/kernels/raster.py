@@ -340,7 +340,7 @@ def rasterize_grid(
     out = output(out, "out", (sizes["B"], h1, w1), wp.uint64, device)
     out.fill_(EMPTY_KEY)
     if out_hits is None:
-        hits = wp.empty((1, 1, 1), dtype=wp.int32, device=device)
+        hits = None  # a null array: the kernel never touches it when count_hits is 0
     else:
         hits = output(out_hits, "out_hits", tuple(out.shape), wp.int32, device)
         hits.zero_()
@@ -392,7 +392,7 @@ def resolve_pixels(
     d0 = to_warp(depth0, "depth0", wp.float32, device)
     check_shape("depth0", d0, ("B", "H", "W"), sizes)
     if attributes is None:
-        attr = wp.zeros((1, 1, 1, 1), dtype=wp.float32, device=device)
+        attr = None  # a null array: never read with n_channels = 0
         n_channels = 0
     else:
         attr = to_warp(attributes, "attributes", wp.float32, device)
@@ -414,7 +414,7 @@ def resolve_pixels(
         output(out.depth, "out.depth", (b, h1, w1), wp.float32, device)
         output(out.corr, "out.corr", (b, h1, w1), wp.vec2, device)
         output(out.attributes, "out.attributes", (b, h1, w1, n_channels), wp.float32, device)
-    shared = int(attr.shape[0] == 1 and b > 1)
+    shared = int(attr is not None and attr.shape[0] == 1 and b > 1)
     wp.launch(
         resolve_pixels_kernel,
         dim=(b, h1, w1),
