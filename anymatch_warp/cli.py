@@ -192,7 +192,7 @@ def _range(name: str, default: tuple[float, float], text: str):
 @click.option("--modalities", type=_Modalities(), default="ir,depth,normal,event", show_default=True, help="Comma-separated modalities of view 0 to write: ir, depth, normal, event ('none' for none).")
 @click.option("--event-source", type=click.Choice(["homography", "mesh"]), default="homography", show_default=True, help="Event camera motion: a small 2D homography (the paper's) or a small 3D motion rendered from the depth mesh.")
 @click.option("--verify/--no-verify", default=True, show_default=True, help="Sample-level geometric consistency verification: keep a pair when the matcher's PCK@tau >= eta.")
-@click.option("--matcher", type=click.Choice(["dis", "sift", "loftr", "roma"]), default="dis", show_default=True, help="Matcher of --verify: dis (dense DIS optical flow, no weights), sift, loftr (kornia, local weights), roma (romatch, local weights).")
+@click.option("--matcher", type=click.Choice(["sift", "dis", "loftr", "roma"]), default="sift", show_default=True, help="Matcher of --verify: sift (OpenCV SIFT + ratio test, no weights; robust to the paper's large motions), dis (dense DIS optical flow, no weights; small motions only), loftr (kornia, local weights), roma (romatch, local weights).")
 @click.option("--matcher-weights", type=click.Path(), default=None, help="Local weights file of loftr/roma (roma's DINOv2 weights go in the config file: matcher_options: {dinov2_weights: PATH}).")
 @click.option("--tau", type=float, default=5.0, show_default=True, help="SGCV pixel threshold τ of PCK@τ.")
 @click.option("--eta", type=float, default=0.6, show_default=True, help="SGCV minimum PCK@τ (fraction) to keep a pair.")

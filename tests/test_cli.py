@@ -55,7 +55,7 @@ def test_demo_writes_the_dataset_contract(demo_out):
     assert len(rows) == 4  # 2 scenes × 2 pairs, η = 0 keeps everything
     assert len({r["pair_id"] for r in rows}) == 4
     config = json.loads((demo_out / "config.json").read_text())
-    assert config["config"]["size"] == 64 and config["backends"]["verify"] == "dis"
+    assert config["config"]["size"] == 64 and config["backends"]["verify"] == "sift"
     assert config["versions"]["warp-lang"]
     assert (demo_out / "failures.jsonl").read_text() == ""
     for r in rows:

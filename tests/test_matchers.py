@@ -90,7 +90,7 @@ def test_dis_sizes_and_consistency():
 
 
 def test_registry():
-    assert isinstance(mm.make_matcher(), mm.DisFlowMatcher)
+    assert isinstance(mm.make_matcher(), mm.SiftMatcher)  # the SGCV default
     assert mm.make_matcher("sift", ratio=0.7).ratio == 0.7
     assert isinstance(mm.make_matcher("sift"), mm.Matcher)
     with pytest.raises(ConfigError, match="unknown name"):

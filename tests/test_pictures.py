@@ -21,9 +21,10 @@ def invoke(*args):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("pictures") / "out"
-    # some pairs kept, some discarded by overlap and by SGCV, so every count is exercised
+    # some pairs kept, some discarded by overlap and by SGCV (DIS fails on the larger motions),
+    # so every count is exercised
     r = invoke("render", "demo:2", out, "--size", "64", "--pairs-per-image", "3", "--workers", "1",
-               "--overlap-min", "0.2", "--eta", "0.5")
+               "--overlap-min", "0.2", "--eta", "0.5", "--matcher", "dis")
     assert r.exit_code == 0, r.output
     return out
 

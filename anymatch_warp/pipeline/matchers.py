@@ -1,6 +1,6 @@
 """Image matchers behind one small protocol, for the SGCV filter and for evaluation.
 
-    matcher = make_matcher("dis")                # or "sift", "loftr", "roma", "command"
+    matcher = make_matcher("sift")               # or "dis", "loftr", "roma", "command"
     m = matcher.match(image0, image1)           # Matches(kpts0, kpts1, confidence)
 
 Every backend returns :class:`Matches` in the project's pixel convention: the centre of the
@@ -9,13 +9,15 @@ pixel at row i, column j is (x=j, y=i), in the pixel frame of the image as it wa
 metadata beside each verdict.
 
 Backends:
-    - ``"dis"`` (:class:`DisFlowMatcher`), the SGCV default: OpenCV's dense DIS optical flow
-      sampled on a grid, kept where forward and backward flow agree. It needs no weights and,
-      like RoMa (the paper's verifier), gives dense matches over the whole overlap, so its PCK
-      measures how much of the image is geometrically consistent rather than how many corners
-      a detector happened to fire on. SGCV compares an image with its own re-rendered view
-      (small, smooth motion, same modality), which is optical flow's home ground.
-    - ``"sift"`` (:class:`SiftMatcher`): OpenCV SIFT with Lowe's ratio test (and a mutual check).
+    - ``"sift"`` (:class:`SiftMatcher`), the SGCV default: OpenCV SIFT with Lowe's ratio test
+      (and a mutual check). It needs no weights and, being a global feature matcher, finds the
+      correspondences of the paper's view ranges (tens to hundreds of pixels of motion, zoom up
+      to ~3×); on the demo scenes at 512² it judges 15 of 16 pairs consistent (PCK@5 0.80–1.0)
+      where DIS judges 6 (measured 2026-12-13).
+    - ``"dis"`` (:class:`DisFlowMatcher`): OpenCV's dense DIS optical flow sampled on a grid,
+      kept where forward and backward flow agree. Dense like RoMa, but an optical flow: it
+      fails on large displacements (its PCK is then ~0 whatever the pair's quality), so it
+      suits only small motions (``--difficulty easy``).
     - ``"loftr"`` (:class:`LoftrMatcher`): kornia's LoFTR with weights from a local file.
     - ``"roma"`` (:class:`RomaMatcher`): RoMa through the optional ``romatch`` package, with
       weights from local files.
@@ -572,7 +574,7 @@ MATCHERS: dict[str, type] = {
     "command": CommandMatcher,
 }
 
-DEFAULT_SGCV_MATCHER = "dis"
+DEFAULT_SGCV_MATCHER = "sift"
 
 
 def make_matcher(name: str = DEFAULT_SGCV_MATCHER, /, **options: Any) -> Matcher:

@@ -87,7 +87,7 @@ class RenderConfig:
         modalities: subset of ``ir``, ``depth``, ``normal``, ``event``.
         event_source: ``homography`` (2D motion, the paper's) or ``mesh`` (3D motion).
         verify: run SGCV.
-        matcher: ``dis`` (default, classical), ``sift``, ``loftr``, ``roma``.
+        matcher: ``sift`` (default, classical), ``dis``, ``loftr``, ``roma``.
         matcher_weights: local weights for ``loftr`` / ``roma``.
         matcher_options: extra keyword options of the matcher (config file only).
         tau, eta: SGCV threshold in pixels and minimum PCK@τ.
@@ -129,7 +129,7 @@ class RenderConfig:
     modalities: tuple[str, ...] = MODALITIES
     event_source: str = "homography"
     verify: bool = True
-    matcher: str = "dis"
+    matcher: str = "sift"
     matcher_weights: str | None = None
     matcher_options: Mapping[str, Any] = field(default_factory=dict)
     tau: float = 5.0
