@@ -18,5 +18,6 @@ def device(request):
 
 @pytest.fixture
 def rng(request):
-    """A generator seeded from the test's name, so each test draws its own reproducible inputs."""
-    return np.random.default_rng(zlib.crc32(request.node.name.encode()))
+    """A generator seeded from the test function's name (not its parameters), so each test draws
+    its own reproducible inputs, the same on every device."""
+    return np.random.default_rng(zlib.crc32(request.node.originalname.encode()))

@@ -9,12 +9,12 @@ from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels import geometry, raster
 
 
-def random_intrinsics(rng, b, h, w):
+def random_intrinsics(rng, b, h, w, f=(0.5, 1.5), c=(0.3, 0.7)):
     K = np.zeros((b, 3, 3))
-    K[:, 0, 0] = rng.uniform(0.5, 1.5, b) * w
-    K[:, 1, 1] = rng.uniform(0.5, 1.5, b) * w
-    K[:, 0, 2] = rng.uniform(0.3, 0.7, b) * w
-    K[:, 1, 2] = rng.uniform(0.3, 0.7, b) * h
+    K[:, 0, 0] = rng.uniform(*f, b) * w
+    K[:, 1, 1] = rng.uniform(*f, b) * w
+    K[:, 0, 2] = rng.uniform(*c, b) * w
+    K[:, 1, 2] = rng.uniform(*c, b) * h
     K[:, 2, 2] = 1
     return K
 
@@ -95,8 +95,9 @@ def test_cull_depth_edges_matches_reference(device, rng):
 def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
     depth = smooth_depth(rng, b, h, w, 1.5, 1.65)  # gentle enough that most cells are drawn
     depth[0, 2:5, 3:7] *= 0.6  # an occluder with depth edges
-    K0, K1 = random_intrinsics(rng, b, h, w), random_intrinsics(rng, b, h1, w1)
-    T = random_poses(rng, b)
+    K0 = random_intrinsics(rng, b, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
+    K1 = random_intrinsics(rng, b, h1, w1, f=(1.0, 1.3), c=(0.45, 0.55))  # the mesh covers most of view 1
+    T = random_poses(rng, b, angle=0.1, trans=0.1)
     return depth, K0, K1, T, (h1, w1)
 
 
@@ -165,3 +166,20 @@ def test_source_visibility_matches_reference(device, rng):
     np.testing.assert_allclose(corr.numpy(), want_corr, atol=1e-4)
     np.testing.assert_array_equal(visible.numpy().astype(bool), want_visible)
     assert want_visible.any() and not want_visible.all()
+
+
+@pytest.mark.skipif(wp.get_cuda_device_count() == 0, reason="needs a CUDA device")
+def test_cpu_and_cuda_results_are_bit_identical():
+    rng = np.random.default_rng(3)
+    depth, K0, K1, T, size1 = _random_scene(rng, b=3, h=40, w=48, h1=44, w1=40)
+    image = rng.uniform(0, 255, (40, 48, 3)).astype(np.float32)
+    outs = {}
+    for dev in ("cpu", "cuda:0"):
+        screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=dev)
+        cells = geometry.cull_depth_edges(depth, device=dev)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, device=dev)
+        px = raster.resolve_pixels(keys, screen, depth, image, device=dev)
+        corr0, vis0 = raster.resolve_source_visibility(keys, screen, depth, cells, device=dev)
+        outs[dev] = [a.numpy() for a in (screen, keys, px.depth, px.corr, px.attributes, corr0, vis0)]
+    for a, b in zip(outs["cpu"], outs["cuda:0"]):
+        np.testing.assert_array_equal(a, b)

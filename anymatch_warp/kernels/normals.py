@@ -33,7 +33,8 @@ from anymatch_warp.errors import InvalidValueError
 from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
 from anymatch_warp.kernels.geometry import is_depth_edge, unproject_pixel
 
-wp.set_module_options({"enable_backward": False})
+# fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 
 # --------------------------------------------------------------------------------------------

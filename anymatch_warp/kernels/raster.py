@@ -29,7 +29,8 @@ import warp as wp
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
 
-wp.set_module_options({"enable_backward": False})
+# fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 SUBPIXEL_SCALE = 256.0  # 8 sub-pixel bits for coverage
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
