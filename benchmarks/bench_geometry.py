@@ -76,6 +76,18 @@ class WarpStage:
         raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
         raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
 
+    def steps(self):
+        """The stage's launches, by name, for per-kernel timing."""
+        d = self.device
+        return [
+            ("perturb_depth", lambda: geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)),
+            ("project_grid_vertices", lambda: geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)),
+            ("cull_depth_edges", lambda: geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)),
+            ("rasterize_grid", lambda: raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], device=d, out=self.keys)),
+            ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)),
+            ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),
+        ]
+
     def capture(self):
         self.run()  # load modules before capture
         with wp.ScopedCapture(device=self.device) as capture:
@@ -158,6 +170,7 @@ def main():
     ap.add_argument("--graph", action="store_true", help="replay a captured CUDA graph (CUDA only)")
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: 128², B = 1, 4")
+    ap.add_argument("--per-kernel", action="store_true", help="also time each launch of the stage on its own")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -193,6 +206,11 @@ def main():
                     n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
+                if args.per_kernel:
+                    stage.run()  # the later steps read what the earlier ones wrote
+                    for name, step in stage.steps():
+                        ms_k = time_it(step, dev, warmup=1, repeat=repeat)
+                        rows.append((f"  {name}", dev, size, b, ms_k, b / ms_k * 1e3, "", ""))
                 if not args.no_torch:
                     tdev = torch.device(dev)
                     t_in = [torch.as_tensor(a, device=tdev) for a in inputs]
@@ -200,9 +218,9 @@ def main():
                         ms_t = time_it(lambda: torch_stage(*t_in), dev, warmup=2 if cuda else 1, repeat=repeat)
                     rows.append(("torch splat", dev, size, b, ms_t, b / ms_t * 1e3, "", ""))
                 del stage
-    print(f"{'impl':<12} {'device':<7} {'size':>5} {'B':>4} {'ms/batch':>10} {'views/s':>10}  notes")
+    print(f"{'impl':<27} {'device':<7} {'size':>5} {'B':>4} {'ms/batch':>10} {'views/s':>10}  notes")
     for impl, dev, size, b, ms, vps, mem, check in rows:
-        print(f"{impl:<12} {dev:<7} {size:>5} {b:>4} {ms:>10.2f} {vps:>10.1f}  {' '.join(x for x in (mem, check) if x)}")
+        print(f"{impl:<27} {dev:<7} {size:>5} {b:>4} {ms:>10.2f} {vps:>10.1f}  {' '.join(x for x in (mem, check) if x)}")
 
 
 if __name__ == "__main__":

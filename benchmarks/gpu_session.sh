@@ -15,13 +15,13 @@ fi
 if [ "$what" = quick ]; then
   timeout 120 python -m pytest -q -p no:cacheprovider tests/test_kernels_geometry.py tests/test_view.py tests/test_events.py tests/test_normals.py 2>&1 | tee "$out/tests.txt" | tail -6
   timeout 40 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
-  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 2>&1 | tee "$out/geometry_512.txt" | tail -9
+  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee "$out/geometry_512.txt" | tail -33
   timeout 40 python benchmarks/bench_events.py --repeats 5 2>&1 | tee "$out/events.txt" | tail -10
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   g="python benchmarks/bench_geometry.py"
   timeout 45 $g --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
-  timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 2>&1 | tee "$out/geometry_512.txt" | tail -9
+  timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee "$out/geometry_512.txt" | tail -33
   timeout 45 $g --devices cuda:0 --batches 64 --sizes 256 1024 --repeat 20 2>&1 | tee "$out/geometry_sizes.txt" | tail -5
   timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 2>&1 | tee "$out/geometry_graph.txt" | tail -5
   timeout 50 python benchmarks/bench_events.py --repeats 5 2>&1 | tee "$out/events.txt" | tail -10
