@@ -183,3 +183,31 @@ def test_cpu_and_cuda_results_are_bit_identical():
         outs[dev] = [a.numpy() for a in (screen, keys, px.depth, px.corr, px.attributes, corr0, vis0)]
     for a, b in zip(outs["cpu"], outs["cuda:0"]):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("large_pixels, capacity", [(1, 1 << 12), (4, 10), (256, 1 << 12)])
+def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity):
+    """Queued triangles (drawn by many threads) and overflow (drawn by their own thread) give the
+    same keys and hit counts as the one-thread-per-triangle pass, on a scene whose camera moves
+    close to the surface so that some triangles cover many pixels."""
+    h = w = 24
+    depth = smooth_depth(rng, 2, h, w, 1.0, 1.02)
+    K = random_intrinsics(rng, 2, h, w, f=(0.9, 1.0), c=(0.5, 0.5))
+    T = random_poses(rng, 2, angle=0.05, trans=0.0)
+    T[:, 2, 3] = -0.92  # towards the surface: ~10× magnification, boxes of 100+ pixels > RASTER_LANES
+    screen = geometry.project_grid_vertices(depth, K.astype(np.float32), T.astype(np.float32), K.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, device=device)
+    plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
+    plain = raster.rasterize_grid(screen, cells, size1=(h, w), queue=raster.make_large_triangle_queue(0, device=device), device=device, out_hits=plain_hits)
+    queue = raster.make_large_triangle_queue(capacity, device=device)
+    split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
+    split = raster.rasterize_grid(screen, cells, size1=(h, w), large_pixels=large_pixels, queue=queue, device=device, out_hits=split_hits)
+    np.testing.assert_array_equal(split.numpy(), plain.numpy())
+    np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())
+    queued = int(queue.count.numpy()[0])
+    assert queued > 0 if large_pixels < 256 else True
+    if large_pixels == 4:
+        assert queued > capacity  # some triangles overflowed the queue and were drawn by their own thread
+    assert (plain.numpy() != raster.EMPTY_KEY).mean() > 0.9
+    s_np = screen.numpy()
+    assert np.ptp(s_np[0, :2, :2, 0]) > 8  # neighbouring vertices ≥ 8 px apart: boxes beyond the lane count

@@ -34,6 +34,7 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 SUBPIXEL_SCALE = 256.0  # 8 sub-pixel bits for coverage
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
+RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 _TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
@@ -117,75 +118,179 @@ def snap(v: float) -> wp.int64:
 # Kernels
 
 
-@wp.kernel
-def rasterize_grid_kernel(
+@wp.struct
+class TriangleSetup:
+    """One grid triangle ready to rasterise: snapped corners, orientation, which edges lie on the
+    mesh boundary, its pixel bounding box in view 1, and its float corners for depth."""
+
+    valid: int
+    ax: wp.int64
+    ay: wp.int64
+    bx: wp.int64
+    by: wp.int64
+    cx: wp.int64
+    cy: wp.int64
+    sign: wp.int64
+    boundary_ab: int
+    boundary_bc: int
+    boundary_ca: int
+    x0: int
+    x1: int
+    y0: int
+    y1: int
+    a: wp.vec3
+    b: wp.vec3
+    c: wp.vec3
+    tri: wp.uint64
+
+
+@wp.func
+def setup_grid_triangle(
     screen: wp.array3d(dtype=wp.vec3),
     cell_keep: wp.array3d(dtype=wp.uint8),
     near: float,
-    count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
-):
-    view, i, j, k = wp.tid()
+    height1: int,
+    width1: int,
+    view: int,
+    i: int,
+    j: int,
+    k: int,
+) -> TriangleSetup:
+    """Set up triangle k of cell (i, j); ``valid`` is 0 when it is culled, reaches the near plane,
+    lies beyond the guard band, has zero snapped area or misses view 1."""
+    t = TriangleSetup()
+    t.valid = 0
     if cell_keep[view, i, j] == wp.uint8(0):
-        return
+        return t
     width = screen.shape[2]
     corners = grid_triangle_corners(i, j, k, width)
     a = screen[view, corners[0] // width, corners[0] % width]
     b = screen[view, corners[1] // width, corners[1] % width]
     c = screen[view, corners[2] // width, corners[2] % width]
     if a[2] < near or b[2] < near or c[2] < near:
-        return  # behind (or on) the near plane: the whole triangle is rejected, not clipped
+        return t  # behind (or on) the near plane: the whole triangle is rejected, not clipped
     lim = GUARD_PX
     if not (wp.abs(a[0]) < lim and wp.abs(a[1]) < lim and wp.abs(b[0]) < lim and wp.abs(b[1]) < lim and wp.abs(c[0]) < lim and wp.abs(c[1]) < lim):
-        return
-    ax = snap(a[0])
-    ay = snap(a[1])
-    bx = snap(b[0])
-    by = snap(b[1])
-    cx = snap(c[0])
-    cy = snap(c[1])
-    area = edge_function(ax, ay, bx, by, cx, cy)
+        return t
+    t.ax = snap(a[0])
+    t.ay = snap(a[1])
+    t.bx = snap(b[0])
+    t.by = snap(b[1])
+    t.cx = snap(c[0])
+    t.cy = snap(c[1])
+    area = edge_function(t.ax, t.ay, t.bx, t.by, t.cx, t.cy)
     if area == wp.int64(0):
-        return
+        return t
     # a negatively oriented (mirrored) triangle is tested with every edge function and direction negated
-    sign = wp.int64(1)
+    t.sign = wp.int64(1)
     if area < wp.int64(0):
-        sign = wp.int64(-1)
+        t.sign = wp.int64(-1)
     # which of the edges a→b, b→c, c→a lie on the mesh boundary (the diagonal c→a / b→c never does)
+    t.boundary_bc = 0
+    t.boundary_ca = 0
     if k == 0:  # a→b top, b→c diagonal, c→a left
-        boundary_ab = is_boundary_cell(cell_keep, view, i - 1, j)
-        boundary_bc = False
-        boundary_ca = is_boundary_cell(cell_keep, view, i, j - 1)
+        t.boundary_ab = int(is_boundary_cell(cell_keep, view, i - 1, j))
+        t.boundary_ca = int(is_boundary_cell(cell_keep, view, i, j - 1))
     else:  # a→b right, b→c bottom, c→a diagonal
-        boundary_ab = is_boundary_cell(cell_keep, view, i, j + 1)
-        boundary_bc = is_boundary_cell(cell_keep, view, i + 1, j)
-        boundary_ca = False
-    height1 = out_keys.shape[1]
-    width1 = out_keys.shape[2]
+        t.boundary_ab = int(is_boundary_cell(cell_keep, view, i, j + 1))
+        t.boundary_bc = int(is_boundary_cell(cell_keep, view, i + 1, j))
     scale = wp.float64(SUBPIXEL_SCALE)
-    x0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(ax, bx), cx)) / scale)))
-    x1 = wp.min(width1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(ax, bx), cx)) / scale)))
-    y0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(ay, by), cy)) / scale)))
-    y1 = wp.min(height1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(ay, by), cy)) / scale)))
-    tri = wp.uint64((i * (width - 1) + j) * 2 + k)
+    t.x0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(t.ax, t.bx), t.cx)) / scale)))
+    t.x1 = wp.min(width1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(t.ax, t.bx), t.cx)) / scale)))
+    t.y0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(t.ay, t.by), t.cy)) / scale)))
+    t.y1 = wp.min(height1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(t.ay, t.by), t.cy)) / scale)))
+    if t.x0 > t.x1 or t.y0 > t.y1:
+        return t
+    t.a = a
+    t.b = b
+    t.c = c
+    t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
+    t.valid = 1
+    return t
+
+
+@wp.func
+def cover_pixel(
+    t: TriangleSetup,
+    view: int,
+    px: int,
+    py: int,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    """If the triangle covers pixel centre (px, py) under the fill rule, offer its depth there."""
     step = wp.int64(SUBPIXEL_SCALE)
-    for py in range(y0, y1 + 1):
-        sy = wp.int64(py) * step
-        for px in range(x0, x1 + 1):
-            sx = wp.int64(px) * step
-            if (
-                edge_includes(sign * edge_function(ax, ay, bx, by, sx, sy), sign * (bx - ax), sign * (by - ay), boundary_ab)
-                and edge_includes(sign * edge_function(bx, by, cx, cy, sx, sy), sign * (cx - bx), sign * (cy - by), boundary_bc)
-                and edge_includes(sign * edge_function(cx, cy, ax, ay, sx, sy), sign * (ax - cx), sign * (ay - cy), boundary_ca)
-            ):
-                w = perspective_weights(screen_barycentrics(a, b, c, float(px), float(py)), a, b, c)
-                z = 1.0 / (w[0] + w[1] + w[2])
-                if z > 0.0 and z < 3.0e38:
-                    key = (wp.uint64(float_bits(z)) << _SHIFT) | tri
-                    wp.atomic_min(out_keys, view, py, px, key)
-                    if count_hits != 0:
-                        wp.atomic_add(out_hits, view, py, px, 1)
+    sx = wp.int64(px) * step
+    sy = wp.int64(py) * step
+    sg = t.sign
+    if (
+        edge_includes(sg * edge_function(t.ax, t.ay, t.bx, t.by, sx, sy), sg * (t.bx - t.ax), sg * (t.by - t.ay), t.boundary_ab != 0)
+        and edge_includes(sg * edge_function(t.bx, t.by, t.cx, t.cy, sx, sy), sg * (t.cx - t.bx), sg * (t.cy - t.by), t.boundary_bc != 0)
+        and edge_includes(sg * edge_function(t.cx, t.cy, t.ax, t.ay, sx, sy), sg * (t.ax - t.cx), sg * (t.ay - t.cy), t.boundary_ca != 0)
+    ):
+        w = perspective_weights(screen_barycentrics(t.a, t.b, t.c, float(px), float(py)), t.a, t.b, t.c)
+        z = 1.0 / (w[0] + w[1] + w[2])
+        if z > 0.0 and z < 3.0e38:
+            key = (wp.uint64(float_bits(z)) << _SHIFT) | t.tri
+            wp.atomic_min(out_keys, view, py, px, key)
+            if count_hits != 0:
+                wp.atomic_add(out_hits, view, py, px, 1)
+
+
+@wp.kernel
+def rasterize_grid_kernel(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    count_hits: int,
+    large_pixels: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+    out_large: wp.array(dtype=wp.vec4i),
+    out_large_count: wp.array(dtype=wp.int32),
+):
+    # One thread per triangle. A triangle whose bounding box exceeds ``large_pixels`` (magnified
+    # near the camera) is queued for rasterize_large_kernel, which spreads its pixels over many
+    # threads, unless the queue is full; the atomic min makes the result independent of who draws.
+    view, i, j, k = wp.tid()
+    t = setup_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+    if t.valid == 0:
+        return
+    if (t.x1 - t.x0 + 1) * (t.y1 - t.y0 + 1) > large_pixels and out_large.shape[0] > 0:
+        slot = wp.atomic_add(out_large_count, 0, 1)
+        if slot < out_large.shape[0]:
+            out_large[slot] = wp.vec4i(view, i, j, k)
+            return
+    for py in range(t.y0, t.y1 + 1):
+        for px in range(t.x0, t.x1 + 1):
+            cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+
+
+@wp.kernel
+def rasterize_large_kernel(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    count_hits: int,
+    large: wp.array(dtype=wp.vec4i),
+    large_count: wp.array(dtype=wp.int32),
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    # ``lanes`` threads per queued triangle, striding over its bounding box
+    slot, lane = wp.tid()
+    if slot >= wp.min(large_count[0], large.shape[0]):
+        return
+    e = large[slot]
+    t = setup_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
+    box_width = t.x1 - t.x0 + 1
+    n = box_width * (t.y1 - t.y0 + 1)
+    lanes = RASTER_LANES
+    p = lane
+    while p < n:
+        cover_pixel(t, e[0], t.x0 + p % box_width, t.y0 + p // box_width, count_hits, out_keys, out_hits)
+        p += lanes
 
 
 @wp.func
@@ -303,23 +408,56 @@ def _screen_and_mask(screen: Any, cell_keep: Any, device, sizes: dict) -> tuple[
     return s, m
 
 
+@dataclass
+class LargeTriangleQueue:
+    """Workspace of ``rasterize_grid``'s second pass: triangles too large for one thread.
+
+    entries: (capacity,) wp.vec4i (view, i, j, k); count: (1,) int32. A caller that rasterises in
+    a loop makes one with ``make_large_triangle_queue`` and passes it each time (no allocation).
+    """
+
+    entries: wp.array
+    count: wp.array
+
+
+def make_large_triangle_queue(capacity: int, *, device: Any = None) -> LargeTriangleQueue:
+    """A queue for up to ``capacity`` large triangles per ``rasterize_grid`` call (0: no second pass)."""
+    if capacity < 0:
+        raise InvalidValueError("capacity", f"must be ≥ 0, got {capacity!r}")
+    device = same_device({}, device)
+    return LargeTriangleQueue(wp.empty(int(capacity), dtype=wp.vec4i, device=device), wp.zeros(1, dtype=wp.int32, device=device))
+
+
+DEFAULT_QUEUE_CAPACITY = 1 << 16  # on CUDA; on the CPU (one thread runs everything) no second pass
+
+
 def rasterize_grid(
     screen: Any,
     cell_keep: Any,
     *,
     size1: tuple[int, int],
     near: float = 1e-3,
+    large_pixels: int = 256,
+    queue: LargeTriangleQueue | None = None,
     device: Any = None,
     out: wp.array | None = None,
     out_hits: wp.array | None = None,
 ) -> wp.array:
     """Rasterise the grid mesh into view 1: one thread per (view, triangle), nearest surface wins.
 
+    Triangles whose pixel bounding box exceeds ``large_pixels`` (surfaces magnified near the
+    camera can span the whole view) go to a second launch with ``RASTER_LANES`` threads each, so
+    one thread never walks a whole image; the result is the same bit for bit either way.
+
     Args:
         screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
+        large_pixels: bounding-box size (pixels) above which a triangle is queued.
+        queue: the second pass's workspace (``make_large_triangle_queue``); default: one of
+            ``DEFAULT_QUEUE_CAPACITY`` on CUDA, none (capacity 0) on the CPU. Triangles beyond its
+            capacity are drawn by their own thread.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -330,6 +468,8 @@ def rasterize_grid(
     """
     if not near > 0:
         raise InvalidValueError("near", f"must be a positive number, got {near!r}")
+    if not isinstance(large_pixels, (int, np.integer)) or large_pixels < 1:
+        raise InvalidValueError("large_pixels", f"must be a positive integer, got {large_pixels!r}")
     device = same_device({"screen": screen}, device)
     sizes: dict[str, int] = {}
     s, m = _screen_and_mask(screen, cell_keep, device, sizes)
@@ -345,8 +485,29 @@ def rasterize_grid(
     else:
         hits = output(out_hits, "out_hits", tuple(out.shape), wp.int32, device)
         hits.zero_()
+    if queue is None:
+        queue = make_large_triangle_queue(0 if device.is_cpu else DEFAULT_QUEUE_CAPACITY, device=device)
+    if queue.entries.device != device or queue.count.device != device:
+        raise ShapeError("queue", f"a LargeTriangleQueue on {device}", f"one on {queue.entries.device}")
+    queue.count.zero_()
+    count_hits = int(out_hits is not None)
     dims = (sizes["B"], sizes["H"] - 1, sizes["W"] - 1, 2)
-    wp.launch(rasterize_grid_kernel, dim=dims, inputs=[s, m, float(near), int(out_hits is not None)], outputs=[out, hits], device=device)
+    wp.launch(
+        rasterize_grid_kernel,
+        dim=dims,
+        inputs=[s, m, float(near), count_hits, int(large_pixels)],
+        outputs=[out, hits, queue.entries, queue.count],
+        device=device,
+    )
+    capacity = queue.entries.shape[0]
+    if capacity > 0:
+        wp.launch(
+            rasterize_large_kernel,
+            dim=(capacity, RASTER_LANES),
+            inputs=[s, m, float(near), count_hits, queue.entries, queue.count],
+            outputs=[out, hits],
+            device=device,
+        )
     return out
 
 
