@@ -498,6 +498,12 @@ def test_npz_round_trip(tmp_path, rng):
     np.testing.assert_array_equal(params["c_pos"], sample.thresholds.c_pos)
     assert params["seed"] == sample.params["seed"] and params["config"]["shot_rate"] == 10.0
     assert not list(tmp_path.glob("*.tmp"))
+    again = tmp_path / "again.npz"
+    ev.save_events(again, sample.stream, sample.params)
+    assert again.read_bytes() == path.read_bytes()  # byte-stable: no write time in the archive
+    import zipfile
+
+    assert {i.date_time for i in zipfile.ZipFile(path).infolist()} == {(1980, 1, 1, 0, 0, 0)}
     broken = tmp_path / "broken.npz"
     broken.write_bytes(path.read_bytes()[:100])
     with pytest.raises(InputError, match="broken"):

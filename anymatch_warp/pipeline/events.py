@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -539,20 +540,26 @@ def save_events(path: str | Path, stream: EventStream, params: Mapping[str, Any]
     params = dict(params or {})
     arrays = {f"param.{k}": v for k, v in params.items() if isinstance(v, np.ndarray)}
     plain = {k: v for k, v in params.items() if not isinstance(v, np.ndarray)}
+    members = {
+        "format_version": np.int64(FORMAT_VERSION),
+        "height": np.int64(stream.height),
+        "width": np.int64(stream.width),
+        "x": np.asarray(stream.x, np.int32),
+        "y": np.asarray(stream.y, np.int32),
+        "t": np.asarray(stream.t, np.float64),
+        "p": np.asarray(stream.p, np.int8),
+        "params_json": np.array(json.dumps(plain, sort_keys=True)),
+        **arrays,
+    }
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(
-            f,
-            format_version=np.int64(FORMAT_VERSION),
-            height=np.int64(stream.height),
-            width=np.int64(stream.width),
-            x=np.asarray(stream.x, np.int32),
-            y=np.asarray(stream.y, np.int32),
-            t=np.asarray(stream.t, np.float64),
-            p=np.asarray(stream.p, np.int8),
-            params_json=np.array(json.dumps(plain, sort_keys=True)),
-            **arrays,
-        )
+    # np.savez's layout (one .npy member per key, deflated), but with a fixed member date, so the
+    # same events give the same bytes (np.savez stamps the write time)
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for key, value in members.items():
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
     os.replace(tmp, path)
 
 
