@@ -41,9 +41,9 @@ def file_contents(out: Path) -> dict:
 
 
 def sorted_rows(out: Path, name: str = "manifest.jsonl") -> list[str]:
-    from anymatch_warp.pipeline.writer import _read_rows
+    from anymatch_warp.pipeline.writer import read_rows
 
-    return sorted(json.dumps(r, sort_keys=True) for r in _read_rows(out / name, repair=False))
+    return sorted(json.dumps(r, sort_keys=True) for r in read_rows(out / name, repair=False))
 
 
 @pytest.fixture(scope="module")

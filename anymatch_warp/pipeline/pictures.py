@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from anymatch_warp.errors import InputError, InvalidValueError
-from anymatch_warp.pipeline.writer import DISCARDED, MANIFEST, _read_rows, read_manifest, read_png, write_png
+from anymatch_warp.pipeline.writer import DISCARDED, MANIFEST, read_rows, read_manifest, read_png, write_png
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 WHITE, BLACK, GREY = (255, 255, 255), (0, 0, 0), (150, 150, 150)
@@ -339,7 +339,7 @@ def dataset_stats(out: str | Path) -> DatasetStats:
         raise InputError(root, "not an anymatch-warp dataset (no manifest.jsonl)")
     s = DatasetStats()
     rows = read_manifest(root)
-    discarded = _read_rows(root / DISCARDED, repair=False)
+    discarded = read_rows(root / DISCARDED, repair=False)
     for r in rows:
         s.written += 1
         s.kept += bool(r.get("kept", True))

@@ -108,12 +108,12 @@ def input_list_sha256(keys: Iterable[str]) -> str:
 def dataset_counts(out: str | Path) -> dict[str, int]:
     """Counts read from OUT's files: pairs (manifest rows), kept, rejected (SGCV: written with
     kept=false or discarded), filtered (overlap), failed and excluded (failures.jsonl rows)."""
-    from anymatch_warp.pipeline.writer import DISCARDED, FAILURES, _read_rows, read_manifest
+    from anymatch_warp.pipeline.writer import DISCARDED, FAILURES, read_rows, read_manifest
 
     out = Path(out)
     rows = read_manifest(out)
-    discarded = _read_rows(out / DISCARDED, repair=False)
-    failures = _read_rows(out / FAILURES, repair=False)
+    discarded = read_rows(out / DISCARDED, repair=False)
+    failures = read_rows(out / FAILURES, repair=False)
     kept = sum(1 for r in rows if r.get("kept", True))
     return {
         "pairs": len(rows),

@@ -60,7 +60,7 @@ class RowCollector(DatasetWriter):
         super().__init__(out)
         self.rows: list[tuple[str, dict]] = []
 
-    def _append(self, name: str, row) -> None:
+    def append_row(self, name: str, row) -> None:
         with self._lock:
             self.rows.append((name, dict(row)))
 
@@ -216,7 +216,7 @@ class RayExecutor:
     def _absorb(self, result: dict) -> None:
         r = self.renderer
         for name, row in result["rows"]:
-            r.writer._append(name, row)  # the driver is the only appender of OUT's row files
+            r.writer.append_row(name, row)  # the driver is the only appender of OUT's row files
             if name in (MANIFEST, DISCARDED):
                 r.writer.finished.add(row["pair_id"])
         r.stats.add(result["stats"])
@@ -229,7 +229,7 @@ class RayExecutor:
         r = self.renderer
         reason = f"the Ray worker died {chunk.attempts} times on this batch ({type(exc).__name__})"
         for w in chunk.items:
-            r.writer._append(FAILURES, {"source": str(w.source), "stage": "worker", "reason": reason})
+            r.writer.append_row(FAILURES, {"source": str(w.source), "stage": "worker", "reason": reason})
             r.failures.append((w.source, "worker", reason))
             r.on_failure(w.source, "worker", reason)
             r.stats.bump(failures=1, images_done=1)

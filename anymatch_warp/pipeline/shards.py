@@ -190,22 +190,22 @@ def merge_datasets(dest: str | Path, sources: Iterable[str | Path], *, mode: str
     for folder, row in sorted(plan, key=lambda fr: fr[1]["pair_id"]):
         # Row first, then the folder: a merge killed between the two leaves a row without its
         # folder, which the next open() drops, while the folder is still in the shard to move again.
-        writer._append(w.MANIFEST, row)
+        writer.append_row(w.MANIFEST, row)
         _transfer(folder, _pair_folder(dest, row), mode)
         result.pairs += 1
-    writer._rewrite(dest / w.MANIFEST, sorted(w.read_manifest(dest), key=lambda r: r["pair_id"]))
-    discarded = {r["pair_id"]: r for r in w._read_rows(dest / w.DISCARDED, repair=False) if "pair_id" in r}
+    writer.rewrite_rows(dest / w.MANIFEST, sorted(w.read_manifest(dest), key=lambda r: r["pair_id"]))
+    discarded = {r["pair_id"]: r for r in w.read_rows(dest / w.DISCARDED, repair=False) if "pair_id" in r}
     for s in sources:
-        for r in w._read_rows(s / w.DISCARDED, repair=False):
+        for r in w.read_rows(s / w.DISCARDED, repair=False):
             if "pair_id" in r and r["pair_id"] not in discarded:
                 discarded[r["pair_id"]] = r
                 result.discarded += 1
-    writer._rewrite(dest / w.DISCARDED, [discarded[k] for k in sorted(discarded)])
+    writer.rewrite_rows(dest / w.DISCARDED, [discarded[k] for k in sorted(discarded)])
     failures = []
     for s in sources:
-        failures += [r | {"shard": s.name} for r in w._read_rows(s / w.FAILURES, repair=False)]
+        failures += [r | {"shard": s.name} for r in w.read_rows(s / w.FAILURES, repair=False)]
     result.failures = len(failures)
-    writer._rewrite(dest / w.FAILURES, failures)
+    writer.rewrite_rows(dest / w.FAILURES, failures)
     record = dict(base)
     record["run"] = {"merged_from": [str(s) for s in sources], "merge_mode": mode,
                      "shards": [list(sp) if sp else None for sp in specs]}

@@ -89,7 +89,7 @@ def _nan_to_none(value: Any) -> Any:
     return value
 
 
-def _read_rows(path: Path, *, repair: bool) -> list[dict]:
+def read_rows(path: Path, *, repair: bool) -> list[dict]:
     """Rows of a JSONL file; a trailing line without newline (a killed append) is dropped and,
     with ``repair``, cut from the file."""
     if not path.is_file():
@@ -172,7 +172,7 @@ class DatasetWriter:
             (out / name).mkdir(parents=True, exist_ok=True)
         for stale in (out / TMP_DIR).iterdir():  # a killed run's half-written pairs
             shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
-        rows = _read_rows(out / MANIFEST, repair=True)
+        rows = read_rows(out / MANIFEST, repair=True)
         with_row = {r["pair_id"]: r for r in rows if "pair_id" in r}
         done = set()
         for pair_id, row in with_row.items():
@@ -184,14 +184,15 @@ class DatasetWriter:
                 if folder.name not in done:  # renamed but killed before its row: redo it
                     shutil.rmtree(folder, ignore_errors=True)
         if len(done) != len(with_row):  # rows whose folder vanished: rewrite the manifest without them
-            self._rewrite(out / MANIFEST, [r for r in rows if r.get("pair_id") in done])
-        done |= {r["pair_id"] for r in _read_rows(out / DISCARDED, repair=True) if "pair_id" in r}
+            self.rewrite_rows(out / MANIFEST, [r for r in rows if r.get("pair_id") in done])
+        done |= {r["pair_id"] for r in read_rows(out / DISCARDED, repair=True) if "pair_id" in r}
         (out / FAILURES).write_text("")  # failures describe the latest run (failed inputs are retried)
         self.finished = done
         return set(done)
 
     @staticmethod
-    def _rewrite(path: Path, rows: list[dict]) -> None:
+    def rewrite_rows(path: Path, rows: list[dict]) -> None:
+        """Replace a JSONL file's rows atomically (merges and resume repairs)."""
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text("".join(to_json(r) + "\n" for r in rows))
         os.replace(tmp, path)
@@ -205,7 +206,8 @@ class DatasetWriter:
 
     # ---- during the run -------------------------------------------------------------------
 
-    def _append(self, name: str, row: Mapping[str, Any]) -> None:
+    def append_row(self, name: str, row: Mapping[str, Any]) -> None:
+        """Append one row to OUT/``name`` (manifest, discarded or failures), thread-safely."""
         line = (to_json(row) + "\n").encode("utf-8")
         with self._lock, open(self.out / name, "ab") as f:
             f.write(line)  # one write of one line: a kill leaves at most a torn last line
@@ -246,22 +248,22 @@ class DatasetWriter:
         final = self.out / parent / pair_id
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        self._append(MANIFEST, full)
+        self.append_row(MANIFEST, full)
         with self._lock:
             self.finished.add(pair_id)
         return full
 
     def discard(self, row: Mapping[str, Any]) -> None:
         """Record a pair that was computed but not written (``reason``: overlap or verify)."""
-        self._append(DISCARDED, {"format_version": FORMAT_VERSION, **row})
+        self.append_row(DISCARDED, {"format_version": FORMAT_VERSION, **row})
         with self._lock:
             self.finished.add(row["pair_id"])
 
     def record_failure(self, source: str, stage: str, reason: str) -> None:
         """Append a failure row: which input, at which stage, why (one line)."""
-        self._append(FAILURES, {"source": str(source), "stage": stage, "reason": reason})
+        self.append_row(FAILURES, {"source": str(source), "stage": stage, "reason": reason})
 
 
 def read_manifest(out: str | Path) -> list[dict]:
     """The manifest rows of a dataset folder (complete lines only)."""
-    return _read_rows(Path(out) / MANIFEST, repair=False)
+    return read_rows(Path(out) / MANIFEST, repair=False)
