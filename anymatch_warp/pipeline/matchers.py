@@ -511,12 +511,12 @@ class CommandMatcher:
     """Run an external matcher program on two image files and read the matches it writes.
 
     ``command`` is a template split like a shell line (``shlex``) and run without a shell; the
-    placeholders ``{image0}``, ``{image1}`` (PNG files, RGB) and ``{output}`` (the matches file
+    fields ``{image0}``, ``{image1}`` (PNG files, RGB) and ``{output}`` (the matches file
     to write, see :func:`read_matches_file`) are substituted in each word, e.g.
     ``"python my_matcher.py --a {image0} --b {image1} --out {output}"``.
 
     Args:
-        command: the template; must contain all three placeholders.
+        command: the template; must contain all three fields.
         output_format: ``"npz"``, ``"npy"`` or ``"txt"``: the suffix of ``{output}``.
         timeout: seconds before the program is killed (a ModelError).
         name: the name recorded in metadata.
