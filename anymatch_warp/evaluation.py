@@ -30,6 +30,7 @@ import numpy as np
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.pipeline.matchers import as_rgb_uint8
+from anymatch_warp.kernels._host import to_numpy
 from anymatch_warp.pipeline.verify import PckResult, pck
 
 __all__ = [
@@ -40,9 +41,7 @@ __all__ = [
 
 
 def _points(x: Any, name: str) -> np.ndarray:
-    if type(x).__module__.split(".")[0] == "torch":
-        x = x.detach().cpu().numpy()
-    a = np.asarray(x, np.float64)
+    a = np.asarray(to_numpy(x), np.float64)
     if a.size == 0:
         a = a.reshape(0, 2)
     if a.ndim != 2 or a.shape[1] != 2:

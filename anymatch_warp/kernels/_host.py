@@ -38,8 +38,18 @@ def resolve_device(device: Any = "auto") -> wp.context.Device:
         raise InvalidValueError("device", f"unknown device {device!r} ({exc})") from None
 
 
-def _is_torch(x: Any) -> bool:
+def is_torch(x: Any) -> bool:
+    """Whether ``x`` is a torch tensor (without importing torch)."""
     return type(x).__module__.split(".")[0] == "torch"
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """A numpy array of a numpy array, torch tensor or ``wp.array`` (copied to the host if needed)."""
+    if is_torch(x):
+        return x.detach().cpu().numpy()
+    if isinstance(x, wp.array):
+        return x.numpy()
+    return np.asarray(x)
 
 
 def to_warp(x: Any, name: str, dtype: Any, device: wp.context.Device) -> wp.array:
@@ -55,7 +65,7 @@ def to_warp(x: Any, name: str, dtype: Any, device: wp.context.Device) -> wp.arra
         if x.dtype != dtype:
             raise ShapeError(name, f"dtype {wp.types.type_repr(dtype)}", f"dtype {wp.types.type_repr(x.dtype)}")
         return x if x.device == device else x.to(device)
-    if _is_torch(x):
+    if is_torch(x):
         import torch  # present, since x is a tensor
 
         want = getattr(torch, np.dtype(scalar).name) if scalar is not np.bool_ else torch.bool
@@ -115,6 +125,17 @@ def same_device(arrays: Mapping[str, Any], device: Any) -> wp.context.Device:
     for a in arrays.values():
         if isinstance(a, wp.array):
             return a.device
-        if _is_torch(a):
+        if is_torch(a):
             return wp.device_from_torch(a.device)
     return resolve_device("auto")
+
+
+def check_intrinsics_values(K: np.ndarray, name: str, *, pinhole: bool = True) -> None:
+    """Validate intrinsics given as a (B, 3, 3) numpy array: finite, fx and fy > 0 and, with
+    ``pinhole``, zero skew and last row (0, 0, 1), the form the kernels assume."""
+    if not np.all(np.isfinite(K)):
+        raise InvalidValueError(name, "contains non-finite values")
+    if np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
+        raise InvalidValueError(name, "focal lengths fx, fy must be positive")
+    if pinhole and (np.any(K[:, 0, 1] != 0) or np.any(K[:, 1, 0] != 0) or np.any(K[:, 2] != [0, 0, 1])):
+        raise InvalidValueError(name, "must be a zero-skew pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")

@@ -432,6 +432,34 @@ def _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_ra
     return dev, frames, t, cp, cn, m, model, sizes
 
 
+def _count_prepared(prepared: tuple, out_count, out_net, out_last) -> EventCounts:
+    """The count launch on ``_prepare``'s checked arrays (shared by both launch functions, so
+    ``simulate_events`` checks its inputs and reads ``times`` back once)."""
+    dev, frames, t, cp, cn, m, model, sizes = prepared
+    shape = (sizes["H"], sizes["W"])
+    count = output(out_count, "out_count", shape, wp.int32, dev)
+    net = output(out_net, "out_net", shape, wp.int32, dev)
+    last = output(out_last, "out_last", shape, wp.int8, dev)
+    status = wp.zeros(3, dtype=wp.int64, device=dev)
+    wp.launch(
+        count_pixel_events,
+        dim=shape,
+        inputs=[frames, t, cp, cn, m, model],
+        outputs=[count, net, last, status],
+        device=dev,
+    )
+    bad_frames, bad_thresholds, total = (int(v) for v in status.numpy())
+    if bad_frames:
+        raise InvalidValueError(
+            "log_frames", f"{bad_frames} pixels have non-finite values or |level| > {MAX_LEVEL} (leak included)"
+        )
+    if bad_thresholds:
+        raise InvalidValueError(
+            "c_pos/c_neg", f"{bad_thresholds} pixels have a threshold below {MIN_THRESHOLD} or non-finite"
+        )
+    return EventCounts(count, net, last, total)
+
+
 def count_events(
     log_frames: Any,
     times: Any,
@@ -476,31 +504,8 @@ def count_events(
         ``MAX_LEVEL``, thresholds below ``MIN_THRESHOLD`` or non-finite, times not increasing,
         negative noise parameters.
     """
-    dev, frames, t, cp, cn, m, model, sizes = _prepare(
-        log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device
-    )
-    shape = (sizes["H"], sizes["W"])
-    count = output(out_count, "out_count", shape, wp.int32, dev)
-    net = output(out_net, "out_net", shape, wp.int32, dev)
-    last = output(out_last, "out_last", shape, wp.int8, dev)
-    status = wp.zeros(3, dtype=wp.int64, device=dev)
-    wp.launch(
-        count_pixel_events,
-        dim=shape,
-        inputs=[frames, t, cp, cn, m, model],
-        outputs=[count, net, last, status],
-        device=dev,
-    )
-    bad_frames, bad_thresholds, total = (int(v) for v in status.numpy())
-    if bad_frames:
-        raise InvalidValueError(
-            "log_frames", f"{bad_frames} pixels have non-finite values or |level| > {MAX_LEVEL} (leak included)"
-        )
-    if bad_thresholds:
-        raise InvalidValueError(
-            "c_pos/c_neg", f"{bad_thresholds} pixels have a threshold below {MIN_THRESHOLD} or non-finite"
-        )
-    return EventCounts(count, net, last, total)
+    prepared = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
+    return _count_prepared(prepared, out_count, out_net, out_last)
 
 
 def simulate_events(
@@ -534,13 +539,9 @@ def simulate_events(
         ShapeError, InvalidValueError: as ``count_events``; InvalidValueError also when the
         stream would exceed 2³¹ − 1 events.
     """
-    dev, frames, t, cp, cn, m, model, sizes = _prepare(
-        log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device
-    )
-    counts = count_events(
-        frames, t, cp, cn, refractory=refractory, sigma_c=sigma_c, leak_rate=leak_rate,
-        shot_rate=shot_rate, seed=seed, mask=m, device=dev,
-    )
+    prepared = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
+    dev, frames, t, cp, cn, m, model, sizes = prepared
+    counts = _count_prepared(prepared, None, None, None)
     n = counts.total
     if n > np.iinfo(np.int32).max:
         raise InvalidValueError("log_frames", f"{n} events exceed the int32 index of one stream")

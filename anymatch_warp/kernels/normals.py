@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from anymatch_warp.errors import InvalidValueError
-from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
+from anymatch_warp.kernels._host import check_intrinsics_values, check_shape, output, same_device, to_warp
 from anymatch_warp.kernels.geometry import is_depth_edge, unproject_pixel
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
@@ -157,15 +157,6 @@ def encode_normals_dsine_kernel(
 # Launch functions
 
 
-def _check_intrinsics(k: wp.array) -> None:
-    # K is tiny (B × 9 floats), so reading it back to validate costs nothing worth avoiding
-    mats = k.numpy().reshape(-1, 3, 3).astype(np.float64)
-    if not np.isfinite(mats).all():
-        raise InvalidValueError("K", "has non-finite entries")
-    if (mats[:, 0, 0] <= 0).any() or (mats[:, 1, 1] <= 0).any():
-        raise InvalidValueError("K", "focal lengths K[0, 0] and K[1, 1] must be positive")
-
-
 def estimate_normals(
     depth: Any, K: Any, *, edge_rtol: float = 0.04, device: Any = "auto", out: wp.array | None = None
 ) -> wp.array:
@@ -198,7 +189,8 @@ def estimate_normals(
     check_shape("depth", d, ("B", "H", "W"), sizes)
     k = to_warp(K, "K", wp.mat33, device)
     check_shape("K", k, ("B",), sizes)
-    _check_intrinsics(k)
+    # K is tiny (B × 9 floats), so reading it back to validate costs nothing worth avoiding
+    check_intrinsics_values(k.numpy().reshape(-1, 3, 3).astype(np.float64), "K", pinhole=False)
     out = output(out, "out", tuple(d.shape), wp.vec3, device)
     wp.launch(estimate_normals_kernel, dim=d.shape, inputs=[d, k, float(edge_rtol)], outputs=[out], device=device)
     return out

@@ -196,7 +196,10 @@ def registered_architectures() -> list[str]:
     return sorted(_ARCHITECTURES)
 
 
-def _load_torch_module(path: Path, architecture: str | None, architecture_kwargs: dict, device: str):
+def load_torch_module(path: Path, architecture: str | None, architecture_kwargs: dict, device: str):
+    """A torch module in eval mode on ``device``: a TorchScript file (``architecture`` None) or a
+    state dict (``torch.load(weights_only=True)``) loaded into a registered architecture;
+    ModelError naming the file otherwise."""
     try:
         import torch
     except ImportError:
@@ -403,7 +406,7 @@ def load_network(
             raise ModelError(p, "an ONNX file carries its own graph; architecture applies to torch state dicts")
         model, kind = open_onnx_session(p, device=dev, n_inputs=1), "onnx"
     elif suffix in _TORCH_SUFFIXES:
-        model, kind = _load_torch_module(p, architecture, dict(architecture_kwargs or {}), dev), "torch"
+        model, kind = load_torch_module(p, architecture, dict(architecture_kwargs or {}), dev), "torch"
     else:
         known = sorted(_ONNX_SUFFIXES | _TORCH_SUFFIXES)
         raise ModelError(p, f"unknown model file type {suffix!r}; expected one of {known}")

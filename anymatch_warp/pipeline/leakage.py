@@ -235,8 +235,8 @@ def find_collisions(a: Sequence[HashedImage], b: Sequence[HashedImage], *, thres
                     chunk: int = 4096) -> list[Collision]:
     """Every (a, b) pair whose pHashes are within ``threshold`` bits, sorted by distance.
 
-    Exhaustive (|A|·|B| XOR + popcount in numpy, ``chunk`` rows of A at a time): 500,000 × 10,000
-    hashes take on the order of a minute on one core.
+    Exhaustive (|A|·|B| XOR + popcount in numpy, ``chunk`` rows of A at a time), ≈ 1e8
+    comparisons/s (docs/SCALING.md §4).
     """
     if not a or not b:
         return []

@@ -42,7 +42,8 @@ import cv2
 import numpy as np
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
-from anymatch_warp.pipeline.backends import _load_torch_module, device_name, one_line_reason, register_architecture
+from anymatch_warp.kernels._host import to_numpy
+from anymatch_warp.pipeline.backends import load_torch_module, device_name, one_line_reason, register_architecture
 
 
 @dataclass(frozen=True)
@@ -108,9 +109,7 @@ def as_rgb_uint8(image: Any, name: str) -> np.ndarray:
     Raises:
         ShapeError: any other shape or dtype, or an image smaller than 2 × 2.
     """
-    if type(image).__module__.split(".")[0] == "torch":
-        image = image.detach().cpu().numpy()
-    a = np.asarray(image)
+    a = to_numpy(image)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[..., 0]
     if a.ndim == 2:
@@ -295,7 +294,7 @@ def load_loftr(weights: str | Path, *, device: Any = "cpu"):
     if not p.is_file():
         raise ModelError(p, "no such LoFTR weights file")
     register_architecture("kornia.LoFTR", _kornia_loftr)
-    return _load_torch_module(p, "kornia.LoFTR", {}, device_name(device))
+    return load_torch_module(p, "kornia.LoFTR", {}, device_name(device))
 
 
 class LoftrMatcher:

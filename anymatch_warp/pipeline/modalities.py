@@ -33,6 +33,7 @@ import numpy as np
 from anymatch_warp.config import config_from_dict
 from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
 from anymatch_warp.kernels.normals import encode_normals_dsine, estimate_normals
+from anymatch_warp.kernels._host import to_numpy
 from anymatch_warp.pipeline.backends import InputSpec, Network, load_network
 
 GEOMETRY_NORMALS = "geometry-from-depth"
@@ -357,17 +358,8 @@ class InfraredConfig:
 # Inputs
 
 
-def _host_array(x: Any) -> np.ndarray:
-    """numpy view of a numpy array, torch tensor or wp.array (copied to the host if needed)."""
-    if type(x).__module__.split(".")[0] == "torch":
-        return x.detach().cpu().numpy()
-    if hasattr(x, "numpy") and type(x).__module__.split(".")[0] == "warp":
-        return x.numpy()
-    return np.asarray(x)
-
-
 def _rgb_batch(images: Any) -> np.ndarray:
-    a = _host_array(images)
+    a = to_numpy(images)
     if a.ndim != 4 or a.shape[-1] != 3 or a.dtype != np.uint8 or a.shape[0] < 1 or min(a.shape[1:3]) < 1:
         raise ShapeError("images", "(B, H, W, 3) uint8 RGB with B >= 1", f"{a.shape} {a.dtype}")
     return a
@@ -480,7 +472,7 @@ def normalised_disparity(depth: Any, config: DepthImageConfig = DepthImageConfig
             whose valid disparities are all equal gets 0.5 there.
         valid: (B, H, W) bool.
     """
-    z = _host_array(depth).astype(np.float64)
+    z = to_numpy(depth).astype(np.float64)
     if z.ndim != 3:
         raise ShapeError("depth", "shape (B, H, W)", z.shape)
     valid = np.isfinite(z) & (z > 0)

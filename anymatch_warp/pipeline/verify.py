@@ -27,13 +27,8 @@ import numpy as np
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ShapeError
 from anymatch_warp.config import config_from_dict
+from anymatch_warp.kernels._host import to_numpy
 from anymatch_warp.pipeline.matchers import Matcher, Matches
-
-
-def _host(x: Any) -> np.ndarray:
-    if type(x).__module__.split(".")[0] == "torch":
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def sample_correspondence(corr0to1: Any, visible0: Any, kpts0: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -54,7 +49,7 @@ def sample_correspondence(corr0to1: Any, visible0: Any, kpts0: Any) -> tuple[np.
     Raises:
         ShapeError: mismatched or malformed shapes.
     """
-    corr, vis, pts = _host(corr0to1), _host(visible0), _host(kpts0)
+    corr, vis, pts = to_numpy(corr0to1), to_numpy(visible0), to_numpy(kpts0)
     if corr.ndim != 3 or corr.shape[2] != 2 or min(corr.shape[:2]) < 2:
         raise ShapeError("corr0to1", "(H, W, 2) with H, W >= 2", corr.shape)
     if vis.shape != corr.shape[:2]:
@@ -126,7 +121,7 @@ def pck(kpts0: Any, kpts1: Any, corr0to1: Any, visible0: Any, thresholds: Sequen
     taus = [float(t) for t in thresholds]
     if not taus or not all(t > 0 and np.isfinite(t) for t in taus):
         raise InvalidValueError("thresholds", f"expected finite pixel thresholds > 0, got {list(thresholds)}")
-    k1 = _host(kpts1)
+    k1 = to_numpy(kpts1)
     k1 = np.asarray(k1, np.float64).reshape(-1, 2) if k1.size == 0 else np.asarray(k1, np.float64)
     gt, valid = sample_correspondence(corr0to1, visible0, kpts0)
     if k1.shape != gt.shape:
@@ -245,7 +240,7 @@ def verify_batch(images0: Any, images1: Any, corr0to1: Any, visible0: Any, match
         images1: (B, H1, W1, 3) uint8 RGB.
         corr0to1: (B, H, W, 2) float32; visible0: (B, H, W) bool (as ``synthesize_views`` returns).
     """
-    a, b, c, v = _host(images0), _host(images1), _host(corr0to1), _host(visible0)
+    a, b, c, v = to_numpy(images0), to_numpy(images1), to_numpy(corr0to1), to_numpy(visible0)
     if c.ndim != 4:
         raise ShapeError("corr0to1", "(B, H, W, 2)", c.shape)
     n = c.shape[0]

@@ -15,25 +15,20 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import warp as wp
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ShapeError
 from anymatch_warp.kernels import geometry, raster
-from anymatch_warp.kernels._host import resolve_device
+from anymatch_warp.kernels._host import check_intrinsics_values, is_torch, resolve_device, to_numpy
 
 # ---------------------------------------------------------------------------------------------
 # Array-library neutrality: numpy in → numpy out, torch in → torch out.
 
 
-def _is_torch(x: Any) -> bool:
-    return type(x).__module__.split(".")[0] == "torch"
-
-
 def _host64(x: Any, name: str) -> np.ndarray:
     """A small argument (K, T) as float64 numpy, for validation."""
-    if _is_torch(x):
-        x = x.detach().cpu().numpy()
     try:
-        return np.asarray(x, dtype=np.float64)
+        return np.asarray(to_numpy(x), dtype=np.float64)
     except (TypeError, ValueError):
         raise ShapeError(name, "a numeric array", type(x).__name__) from None
 
@@ -54,12 +49,7 @@ def check_intrinsics(K: Any, name: str, n_views: int | None = None) -> np.ndarra
     """Validate pinhole intrinsics: (3, 3) or (B, 3, 3), finite, fx, fy > 0, zero skew, last row
     (0, 0, 1). Returns (B, 3, 3) float64."""
     m = _batched(_host64(K, name), name, (3, 3), n_views)
-    if not np.all(np.isfinite(m)):
-        raise InvalidValueError(name, "contains non-finite values")
-    if np.any(m[:, 0, 0] <= 0) or np.any(m[:, 1, 1] <= 0):
-        raise InvalidValueError(name, "focal lengths fx, fy must be positive")
-    if np.any(m[:, 0, 1] != 0) or np.any(m[:, 1, 0] != 0) or np.any(m[:, 2] != [0, 0, 1]):
-        raise InvalidValueError(name, "must be a zero-skew pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    check_intrinsics_values(m, name)
     return m
 
 
@@ -114,7 +104,7 @@ class ViewSynthesis:
 
 
 def _check_depth(depth0: Any, name: str) -> Any:
-    if _is_torch(depth0):
+    if is_torch(depth0):
         import torch
 
         if not bool(torch.isfinite(depth0).all()) or bool((depth0 < 0).any()):
@@ -158,7 +148,7 @@ def synthesize_views(
     Returns:
         ViewSynthesis (deterministic: the same inputs give bit-identical outputs).
     """
-    as_torch = _is_torch(image) or _is_torch(depth0)
+    as_torch = is_torch(image) or is_torch(depth0)
     depth0 = _check_depth(depth0, "depth0")
     if depth0.ndim != 3:
         raise ShapeError("depth0", "shape (B, H, W)", tuple(depth0.shape))
@@ -188,9 +178,9 @@ def synthesize_views(
     if as_torch:
         import torch
 
-        tdev = _torch_device(dev)
-        attributes = image.to(tdev, torch.float32) if _is_torch(image) else torch.as_tensor(np.asarray(image, np.float32), device=tdev)
-        depth_in = depth0.to(tdev, torch.float32) if _is_torch(depth0) else torch.as_tensor(np.asarray(depth0, np.float32), device=tdev)
+        tdev = wp.device_to_torch(dev)
+        attributes = image.to(tdev, torch.float32) if is_torch(image) else torch.as_tensor(np.asarray(image, np.float32), device=tdev)
+        depth_in = depth0.to(tdev, torch.float32) if is_torch(depth0) else torch.as_tensor(np.asarray(depth0, np.float32), device=tdev)
     else:
         attributes = np.asarray(image, np.float32)
         depth_in = np.asarray(depth0, np.float32)
@@ -203,13 +193,7 @@ def synthesize_views(
     return _collect(pixels, corr0to1, visible0, depth_in, is_uint8, as_torch)
 
 
-def _torch_device(dev) -> str:
-    return "cpu" if dev.is_cpu else f"cuda:{dev.ordinal}"
-
-
 def _collect(pixels, corr0to1, visible0, depth_in, is_uint8: bool, as_torch: bool) -> ViewSynthesis:
-    import warp as wp
-
     if as_torch:
         import torch
 
@@ -242,8 +226,8 @@ def synthesize_view(image: Any, depth: Any, K0: Any, K1: Any, T_0to1: Any, **opt
     if len(tuple(getattr(image, "shape", ()))) not in (2, 3):
         raise ShapeError("image", "shape (H, W) or (H, W, C)", tuple(getattr(image, "shape", ())))
     for name, value, shape in (("K0", K0, (3, 3)), ("K1", K1, (3, 3)), ("T_0to1", T_0to1, (4, 4))):
-        if tuple(np.shape(value) if not _is_torch(value) else value.shape) != shape:
-            raise ShapeError(name, f"shape {shape}", tuple(np.shape(value) if not _is_torch(value) else value.shape))
+        if tuple(np.shape(value) if not is_torch(value) else value.shape) != shape:
+            raise ShapeError(name, f"shape {shape}", tuple(np.shape(value) if not is_torch(value) else value.shape))
     return synthesize_views(image, depth[None], K0, K1, T_0to1, **options).view(0)
 
 
@@ -388,7 +372,7 @@ def sample_views(
     d = _check_depth(depth_rel, "depth_rel")
     if d.ndim != 2:
         raise ShapeError("depth_rel", "shape (H, W)", tuple(d.shape))
-    if (d.max() if not _is_torch(d) else float(d.max())) > 1.0:
+    if (d.max() if not is_torch(d) else float(d.max())) > 1.0:
         raise InvalidValueError("depth_rel", "relative depth must be normalised to (0, 1] (0 = no value)")
     height, width = (int(v) for v in d.shape)
     params = [draw_view_params(rng, ranges) for _ in range(n)]
@@ -400,10 +384,8 @@ def sample_views(
     dev = resolve_device(device)
     alpha = np.array([p.alpha for p in params], np.float32)
     beta = np.array([p.beta for p in params], np.float32)
-    depth_in = d.float() if _is_torch(d) else np.asarray(d, np.float32)
+    depth_in = d.float() if is_torch(d) else np.asarray(d, np.float32)
     depth0_wp = geometry.perturb_depth(depth_in, alpha, beta, eps=eps, device=dev)
-    import warp as wp
-
-    depth0 = wp.to_torch(depth0_wp) if (_is_torch(image) or _is_torch(depth_rel)) else depth0_wp.numpy()
+    depth0 = wp.to_torch(depth0_wp) if (is_torch(image) or is_torch(depth_rel)) else depth0_wp.numpy()
     views = synthesize_views(image, depth0, K, K, T, edge_rtol=edge_rtol, near=near, visibility_rtol=visibility_rtol, device=dev)
     return ViewSamples(depth0=depth0, K0=K, K1=K.copy(), T_0to1=T, params=params, views=views)
