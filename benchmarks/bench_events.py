@@ -16,6 +16,16 @@ Rows:
   ``polarity_frame``; torch: its simulation, which tracks the last polarity, then the same).
 - ``voxel grid``: the list, then ``voxel_grid`` (host numpy, deterministic) with 5 bins.
 
+Batched rows (``--batches``, default 1 16 64 256 on CUDA, 1 4 on the CPU), B different images
+and motions per call, images per second:
+- ``sim→frames``: the simulation alone, frames given: ``count_events`` over (B, T, H, W) log
+  frames, then ``polarity_frames`` on the device (the event images a matcher trains on);
+- ``img→frames``: the whole modality from uint8 images on the device: the per-sample draws,
+  luminance, ``homography_log_frames``, the count and ``polarity_frames`` (``simulate_batch``
+  without lists);
+- ``img→lists``: the same with the sorted event lists (count, scan, fill, two sorts).
+Each is checked against single-image runs of the same samples in the same run (same bits).
+
 Usage: ``python benchmarks/bench_events.py [--quick] [--size 512] [--steps 10] [--repeats 10]``.
 """
 
@@ -30,7 +40,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from anymatch_warp.kernels.events import CHANGE_TOLERANCE, count_events, simulate_events
+from anymatch_warp.kernels.events import CHANGE_TOLERANCE, count_events, homography_log_frames, simulate_events
 from anymatch_warp.pipeline import events as ev
 
 
@@ -191,6 +201,56 @@ def bench_device(device: str, size: int, steps: int, threshold: float, warmup: i
     return rows
 
 
+def bench_batched(device: str, size: int, steps: int, batches: list[int], warmup: int, repeats: int, seed: int) -> list:
+    from anymatch_warp.kernels.events import polarity_frames
+
+    rng = np.random.default_rng(seed)
+    photos = [synthetic_photo(size, rng) for _ in range(8)]
+    cfg = ev.EventConfig(steps=steps, max_corner_shift=3.0)
+    tdev = wp.device_to_torch(device)
+    clock = Clock(device)
+    rows = []
+    for b in batches:
+        images = torch.from_numpy(np.stack([photos[i % len(photos)] for i in range(b)])).to(tdev)
+
+        def rngs():
+            return [np.random.default_rng([seed, i]) for i in range(b)]
+
+        given = ev.simulate_batch(images, rngs(), cfg, device=device, stream=False)
+        lum = ev.linear_luminance(images, device=device)
+        shifts = np.stack([p["motion"]["corner_shift"] for p in given.params])
+        frames, mask = homography_log_frames(
+            lum, ev.homography_path(shifts, size, size, steps), cfg.log_eps, device=device)
+        times = wp.array(ev._times(cfg), dtype=wp.float64, device=device)
+        c = np.array([p["threshold"] for p in given.params], np.float32)
+        seeds = np.array([p["seed"] for p in given.params])
+
+        def sim_frames():
+            counts = count_events(frames, times, c, c, mask=mask, seed=seeds, device=device)
+            return polarity_frames(counts.last)
+
+        def img_frames():
+            return polarity_frames(ev.simulate_batch(images, rngs(), cfg, device=device, stream=False).counts.last)
+
+        def img_lists():
+            return ev.simulate_batch(images, rngs(), cfg, device=device, stream=True)
+
+        # Same bits as single-image runs of the same samples (the first and the last of the batch).
+        got = sim_frames().numpy()
+        lists = img_lists().samples()
+        for i in sorted({0, b - 1}):
+            one = ev.make_events(images[i], np.random.default_rng([seed, i]), cfg, device=device)
+            if not (np.array_equal(got[i], ev.polarity_frame(one.last))
+                    and one.stream.t.tobytes() == lists[i].stream.t.tobytes()
+                    and one.stream.x.tobytes() == lists[i].stream.x.tobytes()):
+                raise SystemExit(f"{device}: batch B={b} sample {i} differs from its single-image run")
+        events = sum(len(s.stream) for s in lists)
+        for what, fn in (("sim→frames", sim_frames), ("img→frames", img_frames), ("img→lists", img_lists)):
+            sec = clock.time(fn, warmup, repeats)
+            rows.append((device, what, b, sec * 1e3, b / sec, events / b))
+    return rows
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run (128², 2 repeats)")
@@ -200,18 +260,23 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batches", type=int, nargs="+", default=None,
+                        help="batch sizes of the batched rows (default: 1 16 64 256 on CUDA, 1 4 on the CPU)")
+    parser.add_argument("--no-single", action="store_true", help="only the batched rows")
+    parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda:0 when present")
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.repeats, args.warmup = 128, 2, 1
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else [])
+    devices = args.devices or ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else [])
     print(f"event camera: {args.size}x{args.size}, {args.steps} steps, C = {args.threshold}, "
           f"median of {args.repeats} after {args.warmup} warm-up; torch {torch.__version__}, warp {wp.__version__}")
     for d in devices:
         print(f"  {d}: {wp.get_device(d).name}")
-    print(f"{'device':8} {'output':15} {'impl':6} {'events':>9} {'ms':>10} {'rate':>14}")
-    for device in devices:
+    if not args.no_single:
+        print(f"{'device':8} {'output':15} {'impl':6} {'events':>9} {'ms':>10} {'rate':>14}")
+    for device in devices if not args.no_single else []:
         for dev, what, impl, n, ms, rate, unit in bench_device(
             device, args.size, args.steps, args.threshold, args.warmup, args.repeats, args.seed
         ):
@@ -219,6 +284,15 @@ def main(argv=None) -> None:
                 print(f"{dev:8} {what:15} {impl:6} {n:9d} {'':>10} {ms:10.2e} {unit}")
             else:
                 print(f"{dev:8} {what:15} {impl:6} {n:9d} {ms:10.2f} {rate:14.4g} {unit}/s")
+    print("batched event images (warp; each checked against single-image runs):")
+    print(f"{'device':8} {'path':12} {'B':>5} {'ms/batch':>10} {'images/s':>10} {'events/image':>13}")
+    for device in devices:
+        batches = args.batches or ([1, 16, 64, 256] if device.startswith("cuda") else [1, 4])
+        if args.quick:
+            batches = [1, 2]
+        for dev, what, b, ms, rate, per in bench_batched(device, args.size, args.steps, batches, args.warmup,
+                                                         args.repeats, args.seed):
+            print(f"{dev:8} {what:12} {b:5d} {ms:10.2f} {rate:10.1f} {per:13.0f}")
 
 
 if __name__ == "__main__":

@@ -378,25 +378,86 @@ def test_homography_from_corners(rng):
     np.testing.assert_allclose(proj[:, :2] / proj[:, 2:], dst, atol=1e-9)
 
 
-def test_warp_bilinear_against_numpy(rng):
-    img = rng.random((6, 8)).astype(np.float32)
+@pytest.mark.parametrize("batched", [False, True])
+def test_homography_log_frames_against_numpy(device, rng, batched):
+    from anymatch_warp.kernels.events import homography_log_frames
+
+    img = rng.random((2, 6, 8)).astype(np.float32)
     H = np.array([[1.0, 0.02, 0.3], [-0.01, 1.0, -0.45], [1e-3, 0.0, 1.0]])
-    frames, inside = ev.warp_bilinear(torch.from_numpy(img), np.stack([np.eye(3), H]))
-    np.testing.assert_array_equal(frames[0].numpy(), img)
-    assert inside[0].all()
-    inv = np.linalg.inv(H)
-    for yy in range(6):
-        for xx in range(8):
-            sx, sy, w = inv @ [xx, yy, 1.0]
-            sx, sy = sx / w, sy / w
-            ok = 0 <= sx <= 7 and 0 <= sy <= 5
-            assert bool(inside[1, yy, xx]) == ok
-            if ok:
-                x0, y0 = min(int(sx), 6), min(int(sy), 4)
-                ax, ay = sx - x0, sy - y0
-                v = (1 - ay) * ((1 - ax) * img[y0, x0] + ax * img[y0, x0 + 1]) + ay * (
-                    (1 - ax) * img[y0 + 1, x0] + ax * img[y0 + 1, x0 + 1])
-                assert abs(float(frames[1, yy, xx]) - v) < 1e-6
+    Hs = np.stack([np.stack([np.eye(3), H]), np.stack([np.eye(3), np.linalg.inv(H)])])
+    if batched:
+        frames, mask = homography_log_frames(img, Hs, 1e-3, device=device)
+        frames, mask = frames.numpy(), mask.numpy()
+    else:
+        outs = [homography_log_frames(img[b], Hs[b], 1e-3, device=device) for b in range(2)]
+        frames = np.stack([f.numpy() for f, _ in outs])
+        mask = np.stack([m.numpy() for _, m in outs])
+    assert frames.shape == (2, 2, 6, 8) and mask.shape == (2, 6, 8)
+    # frame 0 is the identity: exactly the image's log
+    np.testing.assert_array_equal(frames[:, 0], np.log(img.astype(np.float64) + 1e-3).astype(np.float32))
+    for b in range(2):
+        inv = np.linalg.inv(Hs[b, 1])
+        for yy in range(6):
+            for xx in range(8):
+                sx, sy, w = inv @ [xx, yy, 1.0]
+                sx, sy = sx / w, sy / w
+                ok = 0 <= sx <= 7 and 0 <= sy <= 5
+                assert bool(mask[b, yy, xx]) == ok
+                if ok:
+                    x0, y0 = min(int(sx), 6), min(int(sy), 4)
+                    ax, ay = sx - x0, sy - y0
+                    im = img[b].astype(np.float64)
+                    v = (1 - ay) * ((1 - ax) * im[y0, x0] + ax * im[y0, x0 + 1]) + ay * (
+                        (1 - ax) * im[y0 + 1, x0] + ax * im[y0 + 1, x0 + 1])
+                    assert abs(float(frames[b, 1, yy, xx]) - math.log(v + 1e-3)) < 1e-5
+    with pytest.raises(ShapeError):
+        homography_log_frames(img, Hs[0], 1e-3, device=device)
+    with pytest.raises(InvalidValueError):
+        homography_log_frames(img[0], np.zeros((2, 3, 3)), 1e-3, device=device)
+
+
+def test_batched_simulation_equals_single_images(device, rng):
+    """B images with their own thresholds, masks and seeds in one launch give each image's own
+    single-image result, bit for bit (noise on, so the per-image seeds matter)."""
+    n, steps, height, width = 3, 6, 9, 11
+    scenes = [_random_scene(rng, steps, height, width) for _ in range(n)]
+    times = scenes[0][1]
+    L = np.stack([sc[0] for sc in scenes])
+    c_pos = rng.uniform(0.1, 0.3, (n, height, width)).astype(np.float32)
+    c_neg = np.array([0.15, 0.2, 0.25], np.float32)  # one per image
+    mask = rng.random((n, height, width)) > 0.2
+    seeds = np.array([3, 11, 2**31 - 1])
+    noise = dict(sigma_c=0.03, shot_rate=20.0, refractory=0.001)
+    batch, counts = simulate_events(L, times, c_pos, c_neg, mask=mask, seed=seeds, device=device, with_counts=True, **noise)
+    assert len(batch) == n and counts.last.shape == (n, height, width)
+    assert sum(counts.total) > 50
+    for b in range(n):
+        single, one = simulate_events(L[b], times, c_pos[b], float(c_neg[b]), mask=mask[b], seed=int(seeds[b]),
+                                      device=device, with_counts=True, **noise)
+        for got, want in zip(batch[b], single):
+            assert got.numpy().tobytes() == want.numpy().tobytes()
+        assert counts.total[b] == one.total == len(single.t)
+        np.testing.assert_array_equal(counts.last.numpy()[b], one.last.numpy())
+        np.testing.assert_array_equal(counts.net.numpy()[b], one.net.numpy())
+        _check_against_reference(single, reference_events(L[b], times, c_pos[b], c_neg[b], mask=mask[b],
+                                                          seed=int(seeds[b]), **noise))
+    only = count_events(L, times, c_pos, c_neg, mask=mask, seed=seeds, device=device, **noise)
+    assert only.total == counts.total
+    np.testing.assert_array_equal(only.count.numpy(), counts.count.numpy())
+    with pytest.raises(InvalidValueError, match="seed"):
+        count_events(L, times, 0.2, 0.2, seed=[1, 2], device=device)
+    with pytest.raises(ShapeError):
+        count_events(L, times, 0.2, 0.2, mask=mask[0], device=device)
+
+
+def test_polarity_frames_kernel(device):
+    from anymatch_warp.kernels.events import polarity_frames
+
+    last = np.array([[[1, 0, -1]], [[0, -1, 1]]], np.int8)
+    rgb = polarity_frames(last, device=device).numpy()
+    assert rgb.shape == (2, 1, 3, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb[0, 0], [[0, 0, 255], [255, 255, 255], [255, 0, 0]])
+    np.testing.assert_array_equal(rgb[1], polarity_frames(last[1], device=device).numpy())
 
 
 def _texture(rng, size=24):
@@ -461,14 +522,30 @@ def test_per_pixel_thresholds(rng):
     assert flat.c_pos == flat.c_neg == flat.c and 0.05 <= flat.c <= 0.5
 
 
-def test_batch_matches_single(rng):
-    images = np.stack([_texture(rng), _texture(rng)])
-    cfg = ev.EventConfig(steps=3)
-    batch = ev.make_events_batch(images, [np.random.default_rng(s) for s in (1, 2)], cfg, device="cpu")
-    single = ev.make_events(images[1], np.random.default_rng(2), cfg, device="cpu")
-    assert batch[1].stream.t.tobytes() == single.stream.t.tobytes()
+@pytest.mark.parametrize("source", ["homography", "mesh"])
+def test_batch_matches_single(rng, source):
+    images = np.stack([_texture(rng), _texture(rng), _texture(rng)])
+    depth, K = _plane_with_box()
+    extra = dict(depths=[depth] * 3, Ks=[K] * 3) if source == "mesh" else {}
+    cfg = ev.EventConfig(steps=3, source=source, threshold_sigma=0.02 if source == "mesh" else 0.0)
+    batch = ev.make_events_batch(images, [np.random.default_rng(s) for s in (1, 2, 3)], cfg, device="cpu", **extra)
+    for b in range(3):
+        single = ev.make_events(images[b], np.random.default_rng(b + 1), cfg, device="cpu",
+                                **({"depth0": depth, "K0": K} if source == "mesh" else {}))
+        assert len(single.stream) > 0
+        for key in ("x", "y", "t", "p"):
+            assert getattr(batch[b].stream, key).tobytes() == getattr(single.stream, key).tobytes()
+        np.testing.assert_array_equal(batch[b].last, single.last)
+        np.testing.assert_array_equal(batch[b].mask, single.mask)
+        assert batch[b].params["seed"] == single.params["seed"]
+    device_batch = ev.simulate_batch(list(images), [np.random.default_rng(s) for s in (1, 2, 3)], cfg,
+                                     device="cpu", stream=False, **extra)
+    assert device_batch.events is None
+    np.testing.assert_array_equal(ev.polarity_frame(device_batch.counts.last)[2], ev.polarity_frame(batch[2].last))
     with pytest.raises(ShapeError):
-        ev.make_events_batch(images, [rng], cfg, device="cpu")
+        ev.make_events_batch(images, [rng], cfg, device="cpu", **extra)
+    with pytest.raises(ShapeError, match="one size"):
+        ev.make_events_batch([images[0], images[1, :20]], [rng, rng], cfg, device="cpu", **extra)
 
 
 def test_config():

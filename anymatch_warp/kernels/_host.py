@@ -15,11 +15,13 @@ import warp as wp
 from anymatch_warp.errors import InvalidValueError, ShapeError
 
 # Scalar dtype of each Warp vector/matrix dtype the kernels use, and its trailing numpy shape.
-_TRAILING_SHAPE = {wp.vec2: (2,), wp.vec3: (3,), wp.mat33: (3, 3), wp.mat44: (4, 4)}
+_TRAILING_SHAPE = {wp.vec2: (2,), wp.vec3: (3,), wp.vec3ub: (3,), wp.mat33: (3, 3), wp.mat33d: (3, 3), wp.mat44: (4, 4)}
 _NUMPY_DTYPE = {
     wp.float32: np.float32,
     wp.float64: np.float64,
+    wp.int8: np.int8,
     wp.int32: np.int32,
+    wp.int64: np.int64,
     wp.uint8: np.uint8,
     wp.uint32: np.uint32,
     wp.uint64: np.uint64,

@@ -32,10 +32,20 @@ promoted from float32), so two streams agree with a float64 reference to roundin
 keeps sub-nanosecond resolution even for absolute times of hours (float32 has only ~60 ns at
 t = 1 s and ~1 ms at t = 10⁴ s).
 
+Batching: every kernel runs over B images at once (one thread per image pixel), each image
+with its own thresholds, mask and seed, sharing the ``times`` axis; an image's result does not
+depend on the batch it is in. The single-image calls are the B = 1 case of the same launches.
+
 Output order: events are sorted by ``t``, ties broken by pixel ``(y, x)`` and then by the pixel's
 own event index ``k`` (chronological), i.e. by the key ``(t, y, x, k)``. The fill writes events
 pixel-major in chronological order, and a stable radix sort on ``t`` keeps that order for equal
-times, so the result is exact and identical on CPU and CUDA.
+times, so the result is exact and identical on CPU and CUDA. A batch is sorted by ``t`` once over
+all images, then stably by image index (only the index bits), which leaves each image's events
+contiguous and in the order a single-image run gives.
+
+Frames for the simulator: ``homography_log_frames`` warps B luminance images along T homographies
+(bilinear) and takes the log in one pass; ``polarity_frames`` turns per-pixel last polarities
+into DSEC/MINIMA RGB event images on the device.
 """
 
 from __future__ import annotations
@@ -46,7 +56,7 @@ import numpy as np
 import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
-from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
+from anymatch_warp.kernels._host import check_shape, is_torch, output, same_device, to_numpy, to_warp
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -60,8 +70,16 @@ MAX_LEVEL = 1000.0
 
 TWO_PI = 6.283185307179586  # a float64 literal: wp.pi is float32
 
-# Slots of the status array the count kernel fills.
+# Slots of the status array the count kernel fills; slot _TOTAL + b holds image b's event total.
 _BAD_FRAMES, _BAD_THRESHOLDS, _TOTAL = 0, 1, 2
+
+# Event-image colours (DSEC's events2video.py and MINIMA): white background, positive blue, negative red.
+POSITIVE_RGB = (0, 0, 255)
+NEGATIVE_RGB = (255, 0, 0)
+BACKGROUND_RGB = (255, 255, 255)
+_POSITIVE = wp.constant(wp.vec3ub(*POSITIVE_RGB))
+_NEGATIVE = wp.constant(wp.vec3ub(*NEGATIVE_RGB))
+_BACKGROUND = wp.constant(wp.vec3ub(*BACKGROUND_RGB))
 
 
 @wp.struct
@@ -72,7 +90,6 @@ class EventModel:
     sigma_c: wp.float64
     leak_rate: wp.float64
     shot_rate: wp.float64
-    seed: wp.int32
 
 
 @wp.struct
@@ -111,16 +128,17 @@ class PixelCursor:
 
 @wp.func
 def leaky_level(
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
     model: EventModel,
     c_pos: wp.float64,
+    b: wp.int32,
     k: wp.int32,
     y: wp.int32,
     x: wp.int32,
 ) -> wp.float64:
-    """Log level of sample ``k`` plus the leak ramp (the signal the pixel compares with ``ref``)."""
-    return wp.float64(log_frames[k, y, x]) + model.leak_rate * c_pos * (times[k] - times[0])
+    """Log level of image ``b``'s sample ``k`` plus the leak ramp (the signal the pixel compares with ``ref``)."""
+    return wp.float64(log_frames[b, k, y, x]) + model.leak_rate * c_pos * (times[k] - times[0])
 
 
 @wp.func
@@ -135,19 +153,21 @@ def is_valid_threshold(c: wp.float64) -> wp.bool:
 
 @wp.func
 def start_pixel(
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
-    c_pos: wp.array2d(dtype=wp.float32),
-    c_neg: wp.array2d(dtype=wp.float32),
+    c_pos: wp.array3d(dtype=wp.float32),
+    c_neg: wp.array3d(dtype=wp.float32),
     model: EventModel,
+    seed: wp.int32,
+    b: wp.int32,
     y: wp.int32,
     x: wp.int32,
 ) -> PixelCursor:
     """A cursor before the first event: ``ref`` at the first frame, no event emitted yet."""
     cur = PixelCursor()
-    cur.c_pos = wp.float64(c_pos[y, x])
-    cur.c_neg = wp.float64(c_neg[y, x])
-    cur.ref = leaky_level(log_frames, times, model, cur.c_pos, 0, y, x)
+    cur.c_pos = wp.float64(c_pos[b, y, x])
+    cur.c_neg = wp.float64(c_neg[b, y, x])
+    cur.ref = leaky_level(log_frames, times, model, cur.c_pos, b, 0, y, x)
     cur.t_last = wp.float64(0.0)
     cur.has_last = 0
     cur.step = 0
@@ -161,10 +181,10 @@ def start_pixel(
     cur.shot_pending = 0
     cur.shot_t = wp.float64(0.0)
     cur.shot_p = 0
-    pixel = y * log_frames.shape[2] + x
+    pixel = y * log_frames.shape[3] + x
     # Two independent streams per pixel, so enabling shot noise leaves the threshold draws alone.
-    cur.rng_c = wp.rand_init(model.seed, 2 * pixel)
-    cur.rng_s = wp.rand_init(model.seed, 2 * pixel + 1)
+    cur.rng_c = wp.rand_init(seed, 2 * pixel)
+    cur.rng_s = wp.rand_init(seed, 2 * pixel + 1)
     cur.done = 0
     cur.bad = 0
     if not (is_valid_threshold(cur.c_pos) and is_valid_threshold(cur.c_neg)):
@@ -182,9 +202,10 @@ def start_pixel(
 @wp.func
 def begin_step(
     cur: PixelCursor,
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
     model: EventModel,
+    b: wp.int32,
     y: wp.int32,
     x: wp.int32,
 ) -> PixelCursor:
@@ -193,7 +214,7 @@ def begin_step(
     out.step = cur.step + 1
     out.l0 = cur.l1
     out.t0 = cur.t1
-    out.l1 = leaky_level(log_frames, times, model, cur.c_pos, out.step, y, x)
+    out.l1 = leaky_level(log_frames, times, model, cur.c_pos, b, out.step, y, x)
     out.t1 = times[out.step]
     if not is_valid_level(out.l1):
         out.bad = 1
@@ -227,9 +248,10 @@ def begin_step(
 @wp.func
 def next_event(
     cur: PixelCursor,
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
     model: EventModel,
+    b: wp.int32,
     y: wp.int32,
     x: wp.int32,
 ) -> PixelCursor:
@@ -267,81 +289,86 @@ def next_event(
             out.event_p = out.shot_p
             out.emitted = 1
             return out
-        if out.step + 1 >= log_frames.shape[0]:
+        if out.step + 1 >= log_frames.shape[1]:
             out.done = 1
         else:
-            out = begin_step(out, log_frames, times, model, y, x)
+            out = begin_step(out, log_frames, times, model, b, y, x)
     return out
 
 
 @wp.kernel
 def count_pixel_events(
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
-    c_pos: wp.array2d(dtype=wp.float32),
-    c_neg: wp.array2d(dtype=wp.float32),
-    mask: wp.array2d(dtype=wp.bool),
+    c_pos: wp.array3d(dtype=wp.float32),
+    c_neg: wp.array3d(dtype=wp.float32),
+    mask: wp.array3d(dtype=wp.bool),
     model: EventModel,
-    out_count: wp.array2d(dtype=wp.int32),
-    out_net: wp.array2d(dtype=wp.int32),
-    out_last: wp.array2d(dtype=wp.int8),
+    seeds: wp.array(dtype=wp.int32),
+    out_count: wp.array3d(dtype=wp.int32),
+    out_net: wp.array3d(dtype=wp.int32),
+    out_last: wp.array3d(dtype=wp.int8),
     out_status: wp.array(dtype=wp.int64),
 ):
-    y, x = wp.tid()
+    b, y, x = wp.tid()
     count = int(0)
     net = int(0)
     last = int(0)
-    if mask[y, x]:
-        cur = start_pixel(log_frames, times, c_pos, c_neg, model, y, x)
-        cur = next_event(cur, log_frames, times, model, y, x)
+    if mask[b, y, x]:
+        cur = start_pixel(log_frames, times, c_pos, c_neg, model, seeds[b], b, y, x)
+        cur = next_event(cur, log_frames, times, model, b, y, x)
         while cur.done == 0:
             if cur.emitted == 1:
                 count += 1
                 net += cur.event_p
                 last = cur.event_p
-            cur = next_event(cur, log_frames, times, model, y, x)
+            cur = next_event(cur, log_frames, times, model, b, y, x)
         if cur.bad == 1:
             wp.atomic_add(out_status, _BAD_FRAMES, wp.int64(1))
         if cur.bad == 2:
             wp.atomic_add(out_status, _BAD_THRESHOLDS, wp.int64(1))
     if count > 0:
-        wp.atomic_add(out_status, _TOTAL, wp.int64(count))
-    out_count[y, x] = count
-    out_net[y, x] = net
-    out_last[y, x] = wp.int8(last)
+        wp.atomic_add(out_status, _TOTAL + b, wp.int64(count))
+    out_count[b, y, x] = count
+    out_net[b, y, x] = net
+    out_last[b, y, x] = wp.int8(last)
 
 
 @wp.kernel
 def fill_pixel_events(
-    log_frames: wp.array3d(dtype=wp.float32),
+    log_frames: wp.array4d(dtype=wp.float32),
     times: wp.array(dtype=wp.float64),
-    c_pos: wp.array2d(dtype=wp.float32),
-    c_neg: wp.array2d(dtype=wp.float32),
-    mask: wp.array2d(dtype=wp.bool),
+    c_pos: wp.array3d(dtype=wp.float32),
+    c_neg: wp.array3d(dtype=wp.float32),
+    mask: wp.array3d(dtype=wp.bool),
     model: EventModel,
+    seeds: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),
     out_keys: wp.array(dtype=wp.float64),
-    out_values: wp.array(dtype=wp.int32),
+    out_values: wp.array(dtype=wp.int64),
 ):
-    y, x = wp.tid()
-    if not mask[y, x]:
+    b, y, x = wp.tid()
+    if not mask[b, y, x]:
         return
-    pixel = y * log_frames.shape[2] + x
-    i = offsets[pixel]
-    cur = start_pixel(log_frames, times, c_pos, c_neg, model, y, x)
-    cur = next_event(cur, log_frames, times, model, y, x)
+    height = log_frames.shape[2]
+    width = log_frames.shape[3]
+    pixel = y * width + x
+    i = offsets[(b * height + y) * width + x]
+    image = wp.int64(b) << wp.int64(32)
+    cur = start_pixel(log_frames, times, c_pos, c_neg, model, seeds[b], b, y, x)
+    cur = next_event(cur, log_frames, times, model, b, y, x)
     while cur.done == 0:
         if cur.emitted == 1:
             out_keys[i] = cur.event_t
-            out_values[i] = 2 * pixel + wp.where(cur.event_p > 0, 1, 0)
+            out_values[i] = image | wp.int64(2 * pixel + wp.where(cur.event_p > 0, 1, 0))
             i += 1
-        cur = next_event(cur, log_frames, times, model, y, x)
+        cur = next_event(cur, log_frames, times, model, b, y, x)
 
 
 @wp.kernel
 def decode_events(
     keys: wp.array(dtype=wp.float64),
-    values: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int64),
     width: wp.int32,
     out_x: wp.array(dtype=wp.int32),
     out_y: wp.array(dtype=wp.int32),
@@ -349,12 +376,73 @@ def decode_events(
     out_p: wp.array(dtype=wp.int8),
 ):
     event = wp.tid()
-    v = values[event]
+    v = wp.int32(values[event] & wp.int64(0xFFFFFFFF))
     pixel = v >> 1
     out_x[event] = pixel % width
     out_y[event] = pixel / width
     out_t[event] = keys[event]
     out_p[event] = wp.int8(wp.where((v & 1) == 1, 1, -1))
+
+
+@wp.kernel
+def fill_image_thresholds(values: wp.array(dtype=wp.float32), out: wp.array3d(dtype=wp.float32)):
+    b, y, x = wp.tid()
+    out[b, y, x] = values[b]
+
+
+@wp.kernel
+def polarity_rgb(last: wp.array3d(dtype=wp.int8), out: wp.array3d(dtype=wp.vec3ub)):
+    b, y, x = wp.tid()
+    p = last[b, y, x]
+    colour = wp.vec3ub(_BACKGROUND)
+    if p > wp.int8(0):
+        colour = _POSITIVE
+    elif p < wp.int8(0):
+        colour = _NEGATIVE
+    out[b, y, x] = colour
+
+
+@wp.kernel
+def homography_log_frames_kernel(
+    luminance: wp.array3d(dtype=wp.float32),
+    inverse: wp.array2d(dtype=wp.mat33d),
+    log_eps: wp.float64,
+    out_frames: wp.array4d(dtype=wp.float32),
+    out_mask: wp.array3d(dtype=wp.bool),
+):
+    b, y, x = wp.tid()
+    height = luminance.shape[1]
+    width = luminance.shape[2]
+    xmax = wp.float64(width - 1)
+    ymax = wp.float64(height - 1)
+    inside_all = bool(True)
+    for k in range(inverse.shape[1]):
+        q = inverse[b, k] * wp.vec3d(wp.float64(x), wp.float64(y), wp.float64(1.0))
+        sx = q[0] / q[2]
+        sy = q[1] / q[2]
+        inside = wp.isfinite(sx) and wp.isfinite(sy)
+        inside = inside and sx >= wp.float64(0.0) and sx <= xmax and sy >= wp.float64(0.0) and sy <= ymax
+        value = wp.float64(0.0)
+        if inside:
+            # x0 clamped to W−2 so x = W−1 is reached with weight 1 (exact at every pixel centre)
+            x0 = wp.min(wp.floor(sx), wp.float64(width - 2))
+            y0 = wp.min(wp.floor(sy), wp.float64(height - 2))
+            wx = sx - x0
+            wy = sy - y0
+            i = int(x0)
+            j = int(y0)
+            v00 = wp.float64(luminance[b, j, i])
+            v01 = wp.float64(luminance[b, j, i + 1])
+            v10 = wp.float64(luminance[b, j + 1, i])
+            v11 = wp.float64(luminance[b, j + 1, i + 1])
+            one = wp.float64(1.0)
+            value = (one - wy) * ((one - wx) * v00 + wx * v01) + wy * ((one - wx) * v10 + wx * v11)
+        else:
+            inside_all = False
+        # the sample is rounded to float32 first (a float32 image), the log taken in float64 and
+        # rounded once, so CPU and CUDA agree even where their float32 logs would differ by an ulp
+        out_frames[b, k, y, x] = wp.float32(wp.log(wp.float64(wp.float32(value)) + log_eps))
+    out_mask[b, y, x] = inside_all
 
 
 class Events(NamedTuple):
@@ -376,12 +464,28 @@ class EventCounts(NamedTuple):
     count: (H, W) int32, number of events; net: (H, W) int32, (#positive − #negative);
     last: (H, W) int8, polarity of the pixel's last event (+1 / −1), 0 where it has none;
     total: the number of events over the image (a Python int).
+    For a batch the arrays are (B, H, W) and ``total`` is a tuple of B ints.
     """
 
     count: wp.array
     net: wp.array
     last: wp.array
-    total: int
+    total: Any
+
+
+class _Prepared(NamedTuple):
+    """Checked inputs in the kernels' batched layout (a single image is B = 1)."""
+
+    device: wp.context.Device
+    frames: wp.array  # (B, T, H, W) float32
+    times: wp.array  # (T,) float64
+    c_pos: wp.array  # (B, H, W) float32
+    c_neg: wp.array
+    mask: wp.array  # (B, H, W) bool
+    model: EventModel
+    seeds: wp.array  # (B,) int32
+    batched: bool
+    sizes: dict
 
 
 def _nonneg(name: str, value: float) -> float:
@@ -391,64 +495,100 @@ def _nonneg(name: str, value: float) -> float:
     return v
 
 
-def _thresholds(c: Any, name: str, sizes: dict, device: wp.context.Device) -> wp.array:
-    """A scalar threshold becomes a full (H, W) array so the kernel has one code path."""
-    if np.ndim(c) == 0 and not isinstance(c, wp.array):
-        return wp.full((sizes["H"], sizes["W"]), float(c), dtype=wp.float32, device=device)
-    arr = to_warp(c, name, wp.float32, device)
+def _per_image(x: Any, name: str, dtype: Any, sizes: dict, batched: bool, device: wp.context.Device) -> wp.array:
+    """An (H, W) argument of one image or (B, H, W) of a batch, as a (B, H, W) array."""
+    arr = to_warp(x, name, dtype, device)
+    if batched:
+        check_shape(name, arr, ("B", "H", "W"), sizes)
+        return arr
     check_shape(name, arr, ("H", "W"), sizes)
-    return arr
+    return arr.reshape((1, sizes["H"], sizes["W"]))
 
 
-def _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device):
+def _thresholds(c: Any, name: str, sizes: dict, batched: bool, device: wp.context.Device) -> wp.array:
+    """A threshold as a (B, H, W) array, so the kernels have one code path: a scalar, (B,) values
+    of a batch (one per image), or per-pixel values."""
+    shape = (sizes["B"], sizes["H"], sizes["W"])
+    if np.ndim(c) == 0 and not isinstance(c, wp.array):
+        return wp.full(shape, float(c), dtype=wp.float32, device=device)
+    if batched and np.ndim(c) == 1:
+        values = to_warp(c, name, wp.float32, device)
+        check_shape(name, values, ("B",), sizes)
+        out = wp.empty(shape, dtype=wp.float32, device=device)
+        wp.launch(fill_image_thresholds, dim=shape, inputs=[values], outputs=[out], device=device)
+        return out
+    return _per_image(c, name, wp.float32, sizes, batched, device)
+
+
+def _seeds(seed: Any, sizes: dict, batched: bool, device: wp.context.Device) -> wp.array:
+    values = np.asarray(seed.numpy() if isinstance(seed, wp.array) else seed)
+    scalar = values.ndim == 0
+    if values.dtype.kind not in "iu" or np.any(values < 0) or np.any(values >= 2**31) or not (
+        scalar or (batched and values.shape == (sizes["B"],))
+    ):
+        want = "an integer in [0, 2**31)" + (" or one per image" if batched else "")
+        raise InvalidValueError("seed", f"must be {want}, got {seed!r}")
+    return wp.array(np.broadcast_to(values, (sizes["B"],)).astype(np.int32), dtype=wp.int32, device=device)
+
+
+def _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device) -> _Prepared:
     dev = same_device({"log_frames": log_frames, "times": times}, device)
     frames = to_warp(log_frames, "log_frames", wp.float32, dev)
     sizes: dict[str, int] = {}
-    check_shape("log_frames", frames, ("T", "H", "W"), sizes)
-    if sizes["T"] < 1 or sizes["H"] < 1 or sizes["W"] < 1:
-        raise ShapeError("log_frames", "shape (T, H, W) with T, H, W ≥ 1", tuple(frames.shape))
+    batched = frames.ndim == 4
+    if frames.ndim not in (3, 4):
+        raise ShapeError("log_frames", "shape (T, H, W) or (B, T, H, W)", tuple(frames.shape))
+    check_shape("log_frames", frames, ("B", "T", "H", "W") if batched else ("T", "H", "W"), sizes)
+    sizes.setdefault("B", 1)
+    if min(sizes.values()) < 1:
+        raise ShapeError("log_frames", "every dimension ≥ 1", tuple(frames.shape))
     if sizes["H"] * sizes["W"] > MAX_PIXELS:
         raise ShapeError("log_frames", f"at most {MAX_PIXELS} pixels per frame", tuple(frames.shape))
-    t = to_warp(times, "times", wp.float64, dev)
-    check_shape("times", t, ("T",), sizes)
-    t_host = t.numpy()
+    if sizes["B"] * sizes["H"] * sizes["W"] > np.iinfo(np.int32).max:
+        raise ShapeError("log_frames", "at most 2**31 − 1 pixels over the batch", tuple(frames.shape))
+    if not batched:
+        frames = frames.reshape((1, *frames.shape))
+    # times are checked on the host: a host array is checked before its copy, a device one read back
+    t_host = to_numpy(times).astype(np.float64, copy=False)
+    if t_host.shape != (sizes["T"],):
+        raise ShapeError("times", f"shape ({sizes['T']},) as log_frames' T", t_host.shape)
     if not np.all(np.isfinite(t_host)) or np.any(np.diff(t_host) <= 0):
         raise InvalidValueError("times", "must be finite and strictly increasing")
-    cp = _thresholds(c_pos, "c_pos", sizes, dev)
-    cn = _thresholds(c_neg, "c_neg", sizes, dev)
+    t = to_warp(times if isinstance(times, wp.array) or is_torch(times) else t_host, "times", wp.float64, dev)
+    cp = _thresholds(c_pos, "c_pos", sizes, batched, dev)
+    cn = _thresholds(c_neg, "c_neg", sizes, batched, dev)
     if mask is None:
-        m = wp.full((sizes["H"], sizes["W"]), True, dtype=wp.bool, device=dev)
+        m = wp.full((sizes["B"], sizes["H"], sizes["W"]), True, dtype=wp.bool, device=dev)
     else:
-        m = to_warp(mask, "mask", wp.bool, dev)
-        check_shape("mask", m, ("H", "W"), sizes)
+        m = _per_image(mask, "mask", wp.bool, sizes, batched, dev)
     model = EventModel()
     model.refractory = _nonneg("refractory", refractory)
     model.sigma_c = _nonneg("sigma_c", sigma_c)
     model.leak_rate = _nonneg("leak_rate", leak_rate)
     model.shot_rate = _nonneg("shot_rate", shot_rate)
-    if not (isinstance(seed, (int, np.integer)) and 0 <= int(seed) < 2**31):
-        raise InvalidValueError("seed", f"must be an integer in [0, 2**31), got {seed!r}")
-    model.seed = int(seed)
-    return dev, frames, t, cp, cn, m, model, sizes
+    return _Prepared(dev, frames, t, cp, cn, m, model, _seeds(seed, sizes, batched, dev), batched, sizes)
 
 
-def _count_prepared(prepared: tuple, out_count, out_net, out_last) -> EventCounts:
+def _count_prepared(prep: _Prepared, out_count, out_net, out_last) -> tuple[wp.array, EventCounts]:
     """The count launch on ``_prepare``'s checked arrays (shared by both launch functions, so
-    ``simulate_events`` checks its inputs and reads ``times`` back once)."""
-    dev, frames, t, cp, cn, m, model, sizes = prepared
-    shape = (sizes["H"], sizes["W"])
-    count = output(out_count, "out_count", shape, wp.int32, dev)
-    net = output(out_net, "out_net", shape, wp.int32, dev)
-    last = output(out_last, "out_last", shape, wp.int8, dev)
-    status = wp.zeros(3, dtype=wp.int64, device=dev)
+    ``simulate_events`` checks its inputs once). Returns the kernel's (B, H, W) count array and
+    the user's ``EventCounts``; one host read-back for the whole batch."""
+    dev, sizes = prep.device, prep.sizes
+    shape = (sizes["B"], sizes["H"], sizes["W"])
+    user_shape = shape if prep.batched else shape[1:]
+    user = [output(o, name, user_shape, dtype, dev) for o, name, dtype in (
+        (out_count, "out_count", wp.int32), (out_net, "out_net", wp.int32), (out_last, "out_last", wp.int8))]
+    count, net, last = (a.reshape(shape) for a in user)
+    status = wp.zeros(_TOTAL + sizes["B"], dtype=wp.int64, device=dev)
     wp.launch(
         count_pixel_events,
         dim=shape,
-        inputs=[frames, t, cp, cn, m, model],
+        inputs=[prep.frames, prep.times, prep.c_pos, prep.c_neg, prep.mask, prep.model, prep.seeds],
         outputs=[count, net, last, status],
         device=dev,
     )
-    bad_frames, bad_thresholds, total = (int(v) for v in status.numpy())
+    values = status.numpy()
+    bad_frames, bad_thresholds = int(values[_BAD_FRAMES]), int(values[_BAD_THRESHOLDS])
     if bad_frames:
         raise InvalidValueError(
             "log_frames", f"{bad_frames} pixels have non-finite values or |level| > {MAX_LEVEL} (leak included)"
@@ -457,7 +597,8 @@ def _count_prepared(prepared: tuple, out_count, out_net, out_last) -> EventCount
         raise InvalidValueError(
             "c_pos/c_neg", f"{bad_thresholds} pixels have a threshold below {MIN_THRESHOLD} or non-finite"
         )
-    return EventCounts(count, net, last, total)
+    totals = [int(v) for v in values[_TOTAL:]]
+    return count, EventCounts(*user, tuple(totals) if prep.batched else totals[0])
 
 
 def count_events(
@@ -470,7 +611,7 @@ def count_events(
     sigma_c: float = 0.0,
     leak_rate: float = 0.0,
     shot_rate: float = 0.0,
-    seed: int = 0,
+    seed: Any = 0,
     mask: Any = None,
     device: Any = "auto",
     out_count: wp.array | None = None,
@@ -481,31 +622,34 @@ def count_events(
 
     Runs the same per-pixel simulation as ``simulate_events`` (so an event frame made from
     ``last`` equals one made from the list, last event winning), but writes only three numbers
-    per pixel.
+    per pixel. One launch for a whole batch.
 
     Args:
         log_frames: (T, H, W) float32, log intensity of each sample (any log base/offset; the
             thresholds are in the same units), finite with |L| ≤ ``MAX_LEVEL`` (also after
-            adding the leak ramp). T ≥ 1; T = 1 gives no events.
+            adding the leak ramp); or (B, T, H, W) for B images sharing ``times``. T = 1 gives
+            no events.
         times: (T,) float64, seconds, strictly increasing.
-        c_pos, c_neg: positive / negative contrast thresholds, scalars or (H, W) float32, log
-            units, each ≥ ``MIN_THRESHOLD``.
+        c_pos, c_neg: positive / negative contrast thresholds, log units, each ≥
+            ``MIN_THRESHOLD``: scalars or (H, W) float32; for a batch also (B,) (one per image)
+            or (B, H, W).
         refractory: seconds, ≥ 0. sigma_c: log units, ≥ 0. leak_rate, shot_rate: Hz, ≥ 0.
-        seed: int in [0, 2³¹), the only source of noise.
-        mask: (H, W) bool or None; pixels where it is False emit no events.
+        seed: int in [0, 2³¹), the only source of noise; for a batch also (B,) ints.
+        mask: (H, W) bool (batch: (B, H, W)) or None; pixels where it is False emit no events.
         device: Warp device; "auto" takes the device of the inputs, else cuda:0 / cpu.
-        out_count, out_net: optional (H, W) int32 outputs; out_last: optional (H, W) int8.
+        out_count, out_net: optional (H, W) (batch: (B, H, W)) int32 outputs; out_last: int8.
 
     Returns:
-        EventCounts(count, net, last, total) on the device.
+        EventCounts(count, net, last, total) on the device; for a batch (B, H, W) arrays and
+        ``total`` a tuple of B ints.
 
     Raises:
         ShapeError: wrong shapes or dtypes. InvalidValueError: log levels non-finite or beyond
         ``MAX_LEVEL``, thresholds below ``MIN_THRESHOLD`` or non-finite, times not increasing,
-        negative noise parameters.
+        negative noise parameters, seeds out of range.
     """
-    prepared = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
-    return _count_prepared(prepared, out_count, out_net, out_last)
+    prep = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
+    return _count_prepared(prep, out_count, out_net, out_last)[1]
 
 
 def simulate_events(
@@ -518,52 +662,150 @@ def simulate_events(
     sigma_c: float = 0.0,
     leak_rate: float = 0.0,
     shot_rate: float = 0.0,
-    seed: int = 0,
+    seed: Any = 0,
     mask: Any = None,
     device: Any = "auto",
-) -> Events:
+    with_counts: bool = False,
+):
     """Simulate an event camera over T log-intensity samples (ESIM's model, see the module doc).
 
     Counts the events of every pixel, prefix-sums the counts into write offsets, fills each
-    pixel's events in chronological order, then stable-sorts all events by time, so the output is
-    exact, ordered by ``(t, y, x, k)`` and bit-identical across runs and devices. The output size
-    is known only after counting, so there is no ``out=``.
+    pixel's events in chronological order, then stable-sorts all events by time (a batch: then
+    stably by image), so the output is exact, ordered by ``(t, y, x, k)`` and bit-identical
+    across runs, devices and batch sizes. The output size is known only after counting, so
+    there is no ``out=``.
 
-    Args: as ``count_events`` (``log_frames`` (T, H, W) float32; ``times`` (T,) float64 seconds;
-        ``c_pos``/``c_neg`` scalars or (H, W) float32; noise parameters; ``mask`` (H, W) bool).
+    Args: as ``count_events`` (``log_frames`` (T, H, W) or (B, T, H, W) float32; ``times`` (T,)
+        float64 seconds; thresholds; noise parameters; ``seed``; ``mask``).
+        with_counts: also return the per-pixel ``EventCounts`` of the same simulation.
 
     Returns:
-        Events(x, y, t, p): (N,) int32, int32, float64 seconds, int8 ±1, sorted by time.
+        Events(x, y, t, p): (N,) int32, int32, float64 seconds, int8 ±1, sorted by time; for a
+        batch a list of B ``Events`` (views into one buffer). With ``with_counts``, a pair
+        (events, counts).
 
     Raises:
         ShapeError, InvalidValueError: as ``count_events``; InvalidValueError also when the
-        stream would exceed 2³¹ − 1 events.
+        events would exceed 2³¹ − 1 (over the batch).
     """
-    prepared = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
-    dev, frames, t, cp, cn, m, model, sizes = prepared
-    counts = _count_prepared(prepared, None, None, None)
-    n = counts.total
+    prep = _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device)
+    dev, sizes = prep.device, prep.sizes
+    count, counts = _count_prepared(prep, None, None, None)
+    totals = list(counts.total) if prep.batched else [counts.total]
+    n = sum(totals)
     if n > np.iinfo(np.int32).max:
         raise InvalidValueError("log_frames", f"{n} events exceed the int32 index of one stream")
-    offsets = wp.empty(sizes["H"] * sizes["W"], dtype=wp.int32, device=dev)
-    wp.utils.array_scan(counts.count.flatten(), offsets, inclusive=False)
+    offsets = wp.empty(sizes["B"] * sizes["H"] * sizes["W"], dtype=wp.int32, device=dev)
+    wp.utils.array_scan(count.flatten(), offsets, inclusive=False)
     # radix_sort_pairs needs room for 2·N keys and values.
     keys = wp.empty(max(2 * n, 1), dtype=wp.float64, device=dev)
-    values = wp.empty(max(2 * n, 1), dtype=wp.int32, device=dev)
+    values = wp.empty(max(2 * n, 1), dtype=wp.int64, device=dev)
     wp.launch(
         fill_pixel_events,
-        dim=(sizes["H"], sizes["W"]),
-        inputs=[frames, t, cp, cn, m, model, offsets],
+        dim=(sizes["B"], sizes["H"], sizes["W"]),
+        inputs=[prep.frames, prep.times, prep.c_pos, prep.c_neg, prep.mask, prep.model, prep.seeds, offsets],
         outputs=[keys, values],
         device=dev,
     )
     wp.utils.radix_sort_pairs(keys, values, n)
-    out = Events(
+    if sizes["B"] > 1:  # group by image (bits 32 and up of the value), stable: each stays in time order
+        wp.utils.radix_sort_pairs(values, keys, n, begin_bit=32, end_bit=32 + (sizes["B"] - 1).bit_length())
+    flat = Events(
         wp.empty(n, dtype=wp.int32, device=dev),
         wp.empty(n, dtype=wp.int32, device=dev),
         wp.empty(n, dtype=wp.float64, device=dev),
         wp.empty(n, dtype=wp.int8, device=dev),
     )
     if n > 0:
-        wp.launch(decode_events, dim=n, inputs=[keys, values, sizes["W"]], outputs=list(out), device=dev)
-    return out
+        wp.launch(decode_events, dim=n, inputs=[keys, values, sizes["W"]], outputs=list(flat), device=dev)
+    if prep.batched:
+        ends = np.cumsum(totals)
+        # (Warp cannot slice an empty range: an image without events gets empty arrays)
+        events = [Events(*(a[int(e - k):int(e)] if k else wp.empty(0, dtype=a.dtype, device=dev) for a in flat))
+                  for k, e in zip(totals, ends)]
+    else:
+        events = flat
+    return (events, counts) if with_counts else events
+
+
+def polarity_frames(last: Any, *, device: Any = "auto", out: wp.array | None = None) -> wp.array:
+    """DSEC/MINIMA event images from per-pixel last polarities, on the device.
+
+    Args:
+        last: (H, W) or (B, H, W) int8, polarity of each pixel's last event (+1 / −1), 0 = none
+            (``count_events(...).last``).
+        out: optional wp.array of ``wp.vec3ub`` with ``last``'s shape.
+
+    Returns:
+        wp.array of ``wp.vec3ub`` shaped like ``last`` (``.numpy()`` / ``wp.to_torch`` give
+        (…, H, W, 3) uint8 RGB): white background, +1 → (0, 0, 255) blue, −1 → (255, 0, 0) red.
+    """
+    dev = same_device({"last": last}, device)
+    arr = to_warp(last, "last", wp.int8, dev)
+    if arr.ndim not in (2, 3):
+        raise ShapeError("last", "shape (H, W) or (B, H, W)", tuple(arr.shape))
+    image = output(out, "out", tuple(arr.shape), wp.vec3ub, dev)
+    shape3 = (1, *arr.shape) if arr.ndim == 2 else tuple(arr.shape)
+    wp.launch(polarity_rgb, dim=shape3, inputs=[arr.reshape(shape3)], outputs=[image.reshape(shape3)], device=dev)
+    return image
+
+
+def homography_log_frames(
+    luminance: Any,
+    H_0tok: Any,
+    log_eps: float,
+    *,
+    device: Any = "auto",
+    out_frames: wp.array | None = None,
+    out_mask: wp.array | None = None,
+) -> tuple[wp.array, wp.array]:
+    """Log-intensity frames of images moved along homography paths, for the simulator.
+
+    Frame k of image b at pixel p is ``ln(Y_b(H[b, k]⁻¹ p) + log_eps)``, Y sampled bilinearly
+    with pixel centres at integer coordinates (float64 coordinates and weights; the sample
+    rounded to float32, its log taken in float64 and rounded to float32).
+
+    Args:
+        luminance: (H, W) or (B, H, W) float32 linear luminance, H, W ≥ 2.
+        H_0tok: (T, 3, 3) or (B, T, 3, 3) homographies mapping source pixels to frame-k pixels
+            (host values, float64; inverted on the host).
+        log_eps: ε > 0 of the log.
+        out_frames: optional (T, H, W) / (B, T, H, W) float32; out_mask: (H, W) / (B, H, W) bool.
+
+    Returns:
+        (frames, mask): the log frames, and ``mask`` True where the sample of every frame lies
+        inside the image (elsewhere the frame holds ln(ε) and the pixel should emit nothing).
+    """
+    dev = same_device({"luminance": luminance}, device)
+    lum = to_warp(luminance, "luminance", wp.float32, dev)
+    batched = lum.ndim == 3
+    sizes: dict[str, int] = {}
+    check_shape("luminance", lum, ("B", "H", "W") if batched else ("H", "W"), sizes)
+    if sizes["H"] < 2 or sizes["W"] < 2:
+        raise ShapeError("luminance", "H ≥ 2 and W ≥ 2", tuple(lum.shape))
+    H = np.asarray(to_numpy(H_0tok), np.float64)
+    want = (sizes["B"], -1, 3, 3) if batched else (-1, 3, 3)
+    if H.ndim != len(want) or H.shape[-2:] != (3, 3) or (batched and H.shape[0] != sizes["B"]) or H.shape[-3] < 1:
+        raise ShapeError("H_0tok", "shape (B, T, 3, 3) as luminance's B" if batched else "shape (T, 3, 3)", H.shape)
+    if not np.all(np.isfinite(H)):
+        raise InvalidValueError("H_0tok", "contains non-finite values")
+    try:
+        inverse = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        raise InvalidValueError("H_0tok", "a homography is singular") from None
+    eps = float(log_eps)
+    if not (np.isfinite(eps) and eps > 0):
+        raise InvalidValueError("log_eps", f"must be finite and > 0, got {log_eps!r}")
+    T = H.shape[-3]
+    b = sizes.get("B", 1)
+    frames = output(out_frames, "out_frames", (b, T, sizes["H"], sizes["W"]) if batched else (T, sizes["H"], sizes["W"]), wp.float32, dev)
+    mask = output(out_mask, "out_mask", tuple(lum.shape), wp.bool, dev)
+    shape = (b, sizes["H"], sizes["W"])
+    wp.launch(
+        homography_log_frames_kernel,
+        dim=shape,
+        inputs=[lum.reshape(shape), wp.array(inverse.reshape(b, T, 3, 3), dtype=wp.mat33d, device=dev), eps],
+        outputs=[frames.reshape((b, T, *shape[1:])), mask.reshape(shape)],
+        device=dev,
+    )
+    return frames, mask

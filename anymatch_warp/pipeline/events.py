@@ -7,7 +7,8 @@ Two frame sources:
 
 - ``"homography"`` (the paper's small 2D motion): the four image corners move by a random offset
   of at most ``max_corner_shift`` px, linearly along the path; frame k is the source warped by
-  the homography of step k, bilinear, pixel centres at integer coordinates.
+  the homography of step k, bilinear, pixel centres at integer coordinates (one Warp launch for
+  a batch, ``kernels.events.homography_log_frames``).
 - ``"mesh"``: frames rendered exactly by the project's mesh rasteriser (``synthesize_views``) along
   a small 3D path (Euler angles and translation growing linearly from the identity), so events
   carry true parallax. Needs the source's z-depth and intrinsics.
@@ -18,12 +19,17 @@ no events at all, not even noise, since their signal is unknown for part of the 
 
 Intensity: the sRGB image is decoded to linear light and reduced to Rec.709 luma
 Y = 0.2126 R + 0.7152 G + 0.0722 B in [0, 1]; frames warp or render Y (light adds linearly) and
-the simulator sees L = ln(Y + log_eps), with ``log_eps`` = 1e-3 by default (ESIM's), which bounds
+the simulator sees L = ln(Y + log_eps) (taken in float64 and rounded to float32), with ``log_eps`` = 1e-3 by default (ESIM's), which bounds
 black pixels at ln(1e-3) ≈ −6.9 so that tiny dark changes do not flood the stream.
 
 Random draws, in this order, from the sample's generator: the motion, the threshold C ~
 U(threshold_range) (the paper's [0.05, 0.5], one per image, c_pos = c_neg = C), the per-pixel
 fixed-pattern variation if ``threshold_sigma`` > 0, then the simulator's noise seed.
+
+Batches: ``simulate_batch`` runs B images of one size through one launch per kernel (frames,
+count, fill, sort) and keeps the results on the device; ``make_events_batch`` copies them out
+per sample, and ``make_events`` is its B = 1 case. A sample's events depend only on its own
+generator, never on the batch it is in.
 
 Event images for matchers: ``polarity_frame`` (DSEC/MINIMA look: white background, positive blue
 RGB (0, 0, 255), negative red RGB (255, 0, 0), a pixel's last event wins) and ``voxel_grid``
@@ -44,15 +50,13 @@ import warp as wp
 
 from anymatch_warp.errors import ConfigError, InputError, InvalidValueError, ShapeError
 from anymatch_warp.kernels import events as event_kernels
-from anymatch_warp.kernels._host import resolve_device
+from anymatch_warp.kernels._host import is_torch, resolve_device
 from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.view import rotation_from_angles, synthesize_views
 
 FORMAT_VERSION = 1  # of the .npz event-stream file
 
-POSITIVE_RGB = (0, 0, 255)  # blue, as DSEC's events2video.py and MINIMA
-NEGATIVE_RGB = (255, 0, 0)  # red
-BACKGROUND_RGB = (255, 255, 255)
+POSITIVE_RGB, NEGATIVE_RGB, BACKGROUND_RGB = event_kernels.POSITIVE_RGB, event_kernels.NEGATIVE_RGB, event_kernels.BACKGROUND_RGB
 
 SOURCES = ("homography", "mesh")
 
@@ -141,15 +145,15 @@ def linear_luminance(image: Any, *, device: Any = "auto"):
     """Rec.709 luma of linear light from an sRGB image.
 
     Args:
-        image: (H, W, 3) uint8 sRGB, or float in [0, 1] (sRGB-encoded); numpy or torch.
+        image: (H, W, 3) or (B, H, W, 3) uint8 sRGB, or float in [0, 1] (sRGB-encoded); numpy or torch.
         device: Warp device name the result lives on ("auto": cuda:0 if present).
 
     Returns:
-        (H, W) float32 torch tensor, linear luminance Y in [0, 1].
+        (H, W) or (B, H, W) float32 torch tensor, linear luminance Y in [0, 1].
     """
     torch = _torch()
-    if len(tuple(image.shape)) != 3 or tuple(image.shape)[2] != 3:
-        raise ShapeError("image", "shape (H, W, 3)", tuple(image.shape))
+    if len(tuple(image.shape)) not in (3, 4) or tuple(image.shape)[-1] != 3:
+        raise ShapeError("image", "shape (H, W, 3) or (B, H, W, 3)", tuple(image.shape))
     tdev = wp.device_to_torch(resolve_device(device))
     x = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(image))
     if x.dtype == torch.uint8:
@@ -166,9 +170,10 @@ def linear_luminance(image: Any, *, device: Any = "auto"):
 
 
 def log_luminance(luminance: Any, eps: float):
-    """L = ln(Y + eps): (…) float32 linear luminance → (…) float32 log intensity."""
+    """L = ln(Y + eps): (…) float32 linear luminance → (…) float32 log intensity, computed in
+    float64 and rounded once (as ``homography_log_frames``), so devices agree to the bit."""
     torch = _torch()
-    return torch.log(luminance + float(eps))
+    return torch.log(luminance.to(torch.float64) + float(eps)).to(torch.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -192,70 +197,54 @@ class Frames:
 
 
 def homography_from_corners(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The 3×3 homography (float64, H[2, 2] = 1) mapping 4 points ``src`` (4, 2) onto ``dst`` (4, 2)."""
-    a = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, ((x, y), (u, v)) in enumerate(zip(np.asarray(src, np.float64), np.asarray(dst, np.float64))):
-        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
-        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
-        b[2 * i], b[2 * i + 1] = u, v
+    """Homographies (float64, H[2, 2] = 1) mapping 4 points ``src`` (…, 4, 2) onto ``dst`` (…, 4, 2).
+
+    Leading dimensions broadcast, so a whole path is one batched solve → (…, 3, 3).
+    """
+    src, dst = np.broadcast_arrays(np.asarray(src, np.float64), np.asarray(dst, np.float64))
+    x, y, u, v = src[..., 0], src[..., 1], dst[..., 0], dst[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    rows_u = np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], -1)  # (…, 4, 8)
+    rows_v = np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], -1)
+    a = np.stack([rows_u, rows_v], -2).reshape(*x.shape[:-1], 8, 8)  # rows u0, v0, u1, v1, …
+    b = np.stack([u, v], -1).reshape(*x.shape[:-1], 8)
     try:
-        h = np.linalg.solve(a, b)
+        h = np.linalg.solve(a, b[..., None])[..., 0]
     except np.linalg.LinAlgError:
         raise InvalidValueError("corners", "degenerate: three of the four points are collinear") from None
-    return np.append(h, 1.0).reshape(3, 3)
-
-
-def warp_bilinear(image: Any, H_0tok: np.ndarray):
-    """Warp a one-channel image by homographies, bilinear, pixel centres at integer coordinates.
-
-    Args:
-        image: (H, W) float torch tensor, H, W ≥ 2.
-        H_0tok: (T, 3, 3) float64 homographies mapping source pixels to frame-k pixels.
-
-    Returns:
-        (frames (T, H, W) float32, inside (T, H, W) bool): frame k at p is image(H_0tok[k]⁻¹ p);
-        ``inside`` is False where that point lies outside [0, W−1] × [0, H−1] (frame value there
-        is the clamped border sample and should be masked).
-    """
-    torch = _torch()
-    height, width = image.shape
-    if height < 2 or width < 2:
-        raise ShapeError("image", "H ≥ 2 and W ≥ 2", tuple(image.shape))
-    dev = image.device
-    inv = torch.as_tensor(np.linalg.inv(np.asarray(H_0tok, np.float64)), device=dev)
-    ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=torch.float64, device=dev),
-        torch.arange(width, dtype=torch.float64, device=dev),
-        indexing="ij",
-    )
-    pts = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)  # (HW, 3)
-    src = torch.einsum("kij,nj->kni", inv, pts)
-    sx, sy = src[..., 0] / src[..., 2], src[..., 1] / src[..., 2]
-    inside = (sx >= 0) & (sx <= width - 1) & (sy >= 0) & (sy <= height - 1)
-    # x0 clamped to W−2 so x = W−1 is reached with weight 1 (exact at every pixel centre).
-    x0 = sx.floor().clamp(0, width - 2)
-    y0 = sy.floor().clamp(0, height - 2)
-    wx = (sx - x0).clamp(0, 1)
-    wy = (sy - y0).clamp(0, 1)
-    flat = image.reshape(-1).to(torch.float64)
-    i00 = (y0 * width + x0).long()
-    v00, v01 = flat[i00], flat[i00 + 1]
-    v10, v11 = flat[i00 + width], flat[i00 + width + 1]
-    value = (1 - wy) * ((1 - wx) * v00 + wx * v01) + wy * ((1 - wx) * v10 + wx * v11)
-    shape = (len(H_0tok), height, width)
-    return value.reshape(shape).to(torch.float32), inside.reshape(shape)
+    return np.concatenate([h, np.ones((*h.shape[:-1], 1))], -1).reshape(*h.shape[:-1], 3, 3)
 
 
 def _times(config: EventConfig) -> np.ndarray:
     return np.linspace(0.0, config.duration, config.steps + 1, dtype=np.float64)
 
 
+def draw_corner_shift(rng: np.random.Generator, config: EventConfig = EventConfig()) -> np.ndarray:
+    """The homography path's random draw: 8 corner offsets ~ U(±max_corner_shift) px → (4, 2)."""
+    return rng.uniform(-config.max_corner_shift, config.max_corner_shift, size=(4, 2))
+
+
+def homography_path(shift: np.ndarray, height: int, width: int, steps: int) -> np.ndarray:
+    """Homographies of a path on which the corners have moved by (k / steps)·shift at step k.
+
+    Args:
+        shift: (4, 2) or (B, 4, 2) corner offsets, px, corners in the order (0, 0), (W−1, 0),
+            (W−1, H−1), (0, H−1).
+
+    Returns:
+        (T, 3, 3) or (B, T, 3, 3) float64, T = steps + 1, step 0 the identity.
+    """
+    corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], np.float64)
+    fractions = (np.arange(steps + 1) / steps)[:, None, None]
+    shift = np.asarray(shift, np.float64)
+    dst = corners + fractions * shift[..., None, :, :]  # (…, T, 4, 2)
+    return homography_from_corners(corners, dst)
+
+
 def homography_frames(luminance: Any, rng: np.random.Generator, config: EventConfig = EventConfig()) -> Frames:
     """Frames along a random small homography path (the paper's 2D motion).
 
-    Draws 8 corner offsets ~ U(−max_corner_shift, max_corner_shift) px; at step k the corners
-    have moved by (k / steps) of them.
+    Draws ``draw_corner_shift``; at step k the corners have moved by (k / steps) of it.
 
     Args:
         luminance: (H, W) float32 torch tensor, linear luminance Y ∈ [0, 1] (``linear_luminance``).
@@ -265,15 +254,13 @@ def homography_frames(luminance: Any, rng: np.random.Generator, config: EventCon
         Frames on the luminance's device; motion = {"corner_shift": (4, 2) list, px}.
     """
     height, width = luminance.shape
-    shift = rng.uniform(-config.max_corner_shift, config.max_corner_shift, size=(4, 2))
-    corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], np.float64)
-    fractions = np.arange(config.steps + 1) / config.steps
-    Hs = np.stack([homography_from_corners(corners, corners + s * shift) for s in fractions])
-    frames, inside = warp_bilinear(luminance, Hs)
-    return Frames(
-        log_luminance(frames, config.log_eps), _times(config), inside.all(0),
-        {"kind": "homography", "corner_shift": shift.tolist()},
+    shift = draw_corner_shift(rng, config)
+    frames, mask = event_kernels.homography_log_frames(
+        luminance.contiguous(), homography_path(shift, height, width, config.steps), config.log_eps,
+        device=wp.device_from_torch(luminance.device),
     )
+    return Frames(wp.to_torch(frames), _times(config), wp.to_torch(mask),
+                  {"kind": "homography", "corner_shift": shift.tolist()})
 
 
 def mesh_frames(
@@ -384,6 +371,152 @@ class EventSample:
     params: dict
 
 
+@dataclass
+class EventBatch:
+    """The event modality of B images of one size, on the device (``simulate_batch``).
+
+    events: list of B ``kernels.events.Events`` (device arrays), or None when the lists were
+    not asked for. counts: ``EventCounts`` with (B, H, W) arrays. mask: (B, H, W) bool
+    ``wp.array``, pixels simulated. thresholds, params: per sample, as ``EventSample``'s.
+    """
+
+    events: list | None
+    counts: event_kernels.EventCounts
+    mask: wp.array
+    thresholds: list[Thresholds]
+    params: list[dict]
+    height: int
+    width: int
+
+    def samples(self) -> list[EventSample]:
+        """Host copies, one ``EventSample`` per image."""
+        last, net, mask = self.counts.last.numpy(), self.counts.net.numpy(), self.mask.numpy()
+        out = []
+        for b, params in enumerate(self.params):
+            if self.events is None:
+                empty = np.zeros(0, np.int32)
+                stream = EventStream(empty, empty, np.zeros(0), np.zeros(0, np.int8), self.height, self.width)
+            else:
+                stream = EventStream(*(a.numpy() for a in self.events[b]), self.height, self.width)
+            out.append(EventSample(stream, last[b], net[b], mask[b], self.thresholds[b], params))
+        return out
+
+
+def _stack_images(images: Sequence[Any]):
+    """(B, H, W, 3) from a batch array or a list of equal-sized images (numpy or torch)."""
+    if not isinstance(images, (list, tuple)):
+        return images
+    if not images:
+        raise ShapeError("images", "at least one image", 0)
+    shapes = {tuple(im.shape) for im in images}
+    if len(shapes) != 1:
+        raise ShapeError("images", "images of one size in a batch", sorted(shapes))
+    if is_torch(images[0]):
+        return _torch().stack(list(images))
+    return np.stack([np.asarray(im) for im in images])
+
+
+def simulate_batch(
+    images: Any,
+    rngs: Sequence[np.random.Generator],
+    config: EventConfig = EventConfig(),
+    *,
+    depths: Sequence[Any] | None = None,
+    Ks: Sequence[Any] | None = None,
+    device: Any = "auto",
+    stream: bool = True,
+) -> EventBatch:
+    """The event modality of a batch, kept on the device: one launch per kernel for all images.
+
+    Args:
+        images: (B, H, W, 3) uint8 sRGB (or float in [0, 1]), numpy or torch, or a list of B
+            such (H, W, 3) images of one size.
+        rngs: one generator per image (draw order in the module doc), so a sample's events do
+            not depend on the batch it is in.
+        config: EventConfig.
+        depths, Ks: per image (H, W) float32 z-depth (0 = no value) and (3, 3) intrinsics in
+            pixels; required by the "mesh" source.
+        device: Warp device.
+        stream: also build the sorted event lists (else only the per-pixel counts).
+
+    Returns:
+        EventBatch.
+    """
+    dev = resolve_device(device)
+    batch = _stack_images(images)
+    lum = linear_luminance(batch, device=dev)
+    if lum.ndim != 3:
+        raise ShapeError("images", "shape (B, H, W, 3) or a list of (H, W, 3)", tuple(batch.shape))
+    n, height, width = (int(v) for v in lum.shape)
+    if len(rngs) != n:
+        raise ShapeError("rngs", f"one generator per image ({n})", len(rngs))
+    for name, seq in (("depths", depths), ("Ks", Ks)):
+        if seq is not None and len(seq) != n:
+            raise ShapeError(name, f"one entry per image ({n})", len(seq))
+    if config.source == "mesh" and (depths is None or Ks is None):
+        raise InvalidValueError("depth0/K0", "the mesh event source needs the source depth and intrinsics")
+
+    motions, mesh, thresholds, seeds = [], [], [], []
+    for b, rng in enumerate(rngs):  # each sample's draws in its own order: motion, thresholds, seed
+        if config.source == "mesh":
+            mesh.append(mesh_frames(lum[b], depths[b], Ks[b], rng, config))
+            motions.append(mesh[-1].motion)
+        else:
+            shift = draw_corner_shift(rng, config)
+            motions.append({"kind": "homography", "corner_shift": shift.tolist()})
+        thresholds.append(draw_thresholds(rng, (height, width), config))
+        seeds.append(int(rng.integers(0, 2**31)))
+    times = _times(config)
+    if config.source == "mesh":
+        torch = _torch()
+        log_frames = torch.stack([f.log_frames for f in mesh]).contiguous()
+        mask = wp.from_torch(torch.stack([f.mask for f in mesh]).contiguous())
+    else:
+        shifts = np.stack([m["corner_shift"] for m in motions])
+        log_frames, mask = event_kernels.homography_log_frames(
+            lum.contiguous(), homography_path(shifts, height, width, config.steps), config.log_eps, device=dev)
+    if all(np.ndim(th.c_pos) == 0 and np.ndim(th.c_neg) == 0 for th in thresholds):
+        c_pos = np.array([th.c_pos for th in thresholds], np.float32)
+        c_neg = np.array([th.c_neg for th in thresholds], np.float32)
+    else:
+        c_pos = np.stack([np.broadcast_to(np.float32(th.c_pos), (height, width)) for th in thresholds])
+        c_neg = np.stack([np.broadcast_to(np.float32(th.c_neg), (height, width)) for th in thresholds])
+    model = dict(refractory=config.refractory, sigma_c=config.sigma_c, leak_rate=config.leak_rate,
+                 shot_rate=config.shot_rate, seed=np.array(seeds, np.int64))
+    args = (log_frames, times, c_pos, c_neg)
+    if stream:
+        events, counts = event_kernels.simulate_events(*args, mask=mask, device=dev, with_counts=True, **model)
+    else:
+        events, counts = None, event_kernels.count_events(*args, mask=mask, device=dev, **model)
+    params = [
+        {
+            "config": asdict(config),
+            "threshold": th.c,
+            "c_pos": th.c_pos,  # a float, or an (H, W) array with per-pixel variation
+            "c_neg": th.c_neg,
+            "seed": seed,
+            "times": times.tolist(),
+            "motion": motion,
+            "simulator": "esim",
+        }
+        for th, seed, motion in zip(thresholds, seeds, motions)
+    ]
+    return EventBatch(events, counts, mask, thresholds, params, height, width)
+
+
+def make_events_batch(
+    images: Any,
+    rngs: Sequence[np.random.Generator],
+    config: EventConfig = EventConfig(),
+    *,
+    depths: Sequence[Any] | None = None,
+    Ks: Sequence[Any] | None = None,
+    device: Any = "auto",
+) -> list[EventSample]:
+    """``simulate_batch`` with the results copied to the host: one ``EventSample`` per image."""
+    return simulate_batch(images, rngs, config, depths=depths, Ks=Ks, device=device).samples()
+
+
 def make_events(
     image: Any,
     rng: np.random.Generator,
@@ -406,59 +539,12 @@ def make_events(
     Returns:
         EventSample (numpy arrays).
     """
-    dev = resolve_device(device)
-    lum = linear_luminance(image, device=dev)
-    if config.source == "mesh":
-        if depth0 is None or K0 is None:
-            raise InvalidValueError("depth0/K0", "the mesh event source needs the source depth and intrinsics")
-        frames = mesh_frames(lum, depth0, K0, rng, config)
-    else:
-        frames = homography_frames(lum, rng, config)
-    thresholds = draw_thresholds(rng, tuple(lum.shape), config)
-    seed = int(rng.integers(0, 2**31))
-    model = dict(refractory=config.refractory, sigma_c=config.sigma_c, leak_rate=config.leak_rate,
-                 shot_rate=config.shot_rate, seed=seed)
-    args = (frames.log_frames, frames.times, thresholds.c_pos, thresholds.c_neg)
-    ev = event_kernels.simulate_events(*args, mask=frames.mask, device=dev, **model)
-    counts = event_kernels.count_events(*args, mask=frames.mask, device=dev, **model)
-    height, width = (int(v) for v in lum.shape)
-    stream = EventStream(ev.x.numpy(), ev.y.numpy(), ev.t.numpy(), ev.p.numpy(), height, width)
-    params = {
-        "config": asdict(config),
-        "threshold": thresholds.c,
-        "c_pos": thresholds.c_pos,  # a float, or an (H, W) array with per-pixel variation
-        "c_neg": thresholds.c_neg,
-        "seed": seed,
-        "times": frames.times.tolist(),
-        "motion": frames.motion,
-        "simulator": "esim",
-    }
-    return EventSample(stream, counts.last.numpy(), counts.net.numpy(), frames.mask.cpu().numpy(), thresholds, params)
-
-
-def make_events_batch(
-    images: Sequence[Any],
-    rngs: Sequence[np.random.Generator],
-    config: EventConfig = EventConfig(),
-    *,
-    depths: Sequence[Any] | None = None,
-    Ks: Sequence[Any] | None = None,
-    device: Any = "auto",
-) -> list[EventSample]:
-    """``make_events`` over a batch: images (B, H, W, 3) or a list, one generator per sample (so
-    a sample's events do not depend on the batch it is in); depths/Ks per sample for "mesh"."""
-    if len(rngs) != len(images):
-        raise ShapeError("rngs", f"one generator per image ({len(images)})", len(rngs))
-    for name, seq in (("depths", depths), ("Ks", Ks)):
-        if seq is not None and len(seq) != len(images):
-            raise ShapeError(name, f"one entry per image ({len(images)})", len(seq))
-    return [
-        make_events(
-            image, rng, config,
-            depth0=None if depths is None else depths[i], K0=None if Ks is None else Ks[i], device=device,
-        )
-        for i, (image, rng) in enumerate(zip(images, rngs))
-    ]
+    if len(tuple(image.shape)) != 3:
+        raise ShapeError("image", "shape (H, W, 3)", tuple(image.shape))
+    return make_events_batch(
+        [image], [rng], config, depths=None if depth0 is None else [depth0], Ks=None if K0 is None else [K0],
+        device=device,
+    )[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,23 +552,22 @@ def make_events_batch(
 
 
 def polarity_frame(last: Any) -> np.ndarray:
-    """DSEC/MINIMA event frame from per-pixel last polarities.
+    """DSEC/MINIMA event frame(s) from per-pixel last polarities (``kernels.events.polarity_frames``).
 
     Args:
-        last: (H, W) integer, polarity of each pixel's last event (+1 / −1), 0 = none
-            (``EventSample.last``, ``count_events(...).last``).
+        last: (H, W) or (B, H, W) integer, polarity of each pixel's last event (+1 / −1), 0 =
+            none (``EventSample.last``, ``count_events(...).last``); numpy or ``wp.array``
+            (rendered on its device).
 
     Returns:
-        (H, W, 3) uint8 RGB: white background, +1 → (0, 0, 255) blue, −1 → (255, 0, 0) red.
+        (…, H, W, 3) uint8 RGB numpy: white background, +1 → (0, 0, 255) blue, −1 → (255, 0, 0) red.
     """
-    a = last.numpy() if isinstance(last, wp.array) else np.asarray(last)
-    if a.ndim != 2 or a.dtype.kind not in "iu":
-        raise ShapeError("last", "(H, W) integer array", f"{a.shape} {a.dtype}")
-    out = np.empty((*a.shape, 3), np.uint8)
-    out[:] = BACKGROUND_RGB
-    out[a > 0] = POSITIVE_RGB
-    out[a < 0] = NEGATIVE_RGB
-    return out
+    if isinstance(last, wp.array):
+        return event_kernels.polarity_frames(last).numpy()
+    a = np.asarray(last)
+    if a.ndim not in (2, 3) or a.dtype.kind not in "iu":
+        raise ShapeError("last", "(H, W) or (B, H, W) integer array", f"{a.shape} {a.dtype}")
+    return event_kernels.polarity_frames(np.sign(a).astype(np.int8), device="cpu").numpy()
 
 
 def voxel_grid(
