@@ -32,13 +32,16 @@ from anymatch_warp.kernels._host import check_shape, output, same_device, to_war
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
-SUBPIXEL_SCALE = 256.0  # 8 sub-pixel bits for coverage
+SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
+SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
 RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 _TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
 _SHIFT = wp.constant(wp.uint64(32))
+_SUBPIXEL_BITS = wp.constant(wp.int64(SUBPIXEL_BITS))
+_SUBPIXEL_ROUND_UP = wp.constant(wp.int64((1 << SUBPIXEL_BITS) - 1))
 
 
 @wp.func_native("union { float f; wp::uint32 u; } c; c.f = x; return c.u;")
@@ -146,9 +149,12 @@ class TriangleSetup:
 
 @wp.func
 def setup_grid_triangle(
-    screen: wp.array3d(dtype=wp.vec3),
+    a: wp.vec3,
+    b: wp.vec3,
+    c: wp.vec3,
     cell_keep: wp.array3d(dtype=wp.uint8),
     near: float,
+    width: int,
     height1: int,
     width1: int,
     view: int,
@@ -156,17 +162,11 @@ def setup_grid_triangle(
     j: int,
     k: int,
 ) -> TriangleSetup:
-    """Set up triangle k of cell (i, j); ``valid`` is 0 when it is culled, reaches the near plane,
-    lies beyond the guard band, has zero snapped area or misses view 1."""
+    """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, z in view 1) are
+    given; ``valid`` is 0 when it reaches the near plane, lies beyond the guard band, has zero
+    snapped area or misses view 1. ``width`` is the grid's (view 0's) width."""
     t = TriangleSetup()
     t.valid = 0
-    if cell_keep[view, i, j] == wp.uint8(0):
-        return t
-    width = screen.shape[2]
-    corners = grid_triangle_corners(i, j, k, width)
-    a = screen[view, corners[0] // width, corners[0] % width]
-    b = screen[view, corners[1] // width, corners[1] % width]
-    c = screen[view, corners[2] // width, corners[2] % width]
     if a[2] < near or b[2] < near or c[2] < near:
         return t  # behind (or on) the near plane: the whole triangle is rejected, not clipped
     lim = GUARD_PX
@@ -194,11 +194,11 @@ def setup_grid_triangle(
     else:  # a→b right, b→c bottom, c→a diagonal
         t.boundary_ab = int(is_boundary_cell(cell_keep, view, i, j + 1))
         t.boundary_bc = int(is_boundary_cell(cell_keep, view, i + 1, j))
-    scale = wp.float64(SUBPIXEL_SCALE)
-    t.x0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(t.ax, t.bx), t.cx)) / scale)))
-    t.x1 = wp.min(width1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(t.ax, t.bx), t.cx)) / scale)))
-    t.y0 = wp.max(0, int(wp.ceil(wp.float64(wp.min(wp.min(t.ay, t.by), t.cy)) / scale)))
-    t.y1 = wp.min(height1 - 1, int(wp.floor(wp.float64(wp.max(wp.max(t.ay, t.by), t.cy)) / scale)))
+    # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact)
+    t.x0 = wp.max(0, int((wp.min(wp.min(t.ax, t.bx), t.cx) + _SUBPIXEL_ROUND_UP) >> _SUBPIXEL_BITS))
+    t.x1 = wp.min(width1 - 1, int(wp.max(wp.max(t.ax, t.bx), t.cx) >> _SUBPIXEL_BITS))
+    t.y0 = wp.max(0, int((wp.min(wp.min(t.ay, t.by), t.cy) + _SUBPIXEL_ROUND_UP) >> _SUBPIXEL_BITS))
+    t.y1 = wp.min(height1 - 1, int(wp.max(wp.max(t.ay, t.by), t.cy) >> _SUBPIXEL_BITS))
     if t.x0 > t.x1 or t.y0 > t.y1:
         return t
     t.a = a
@@ -207,6 +207,30 @@ def setup_grid_triangle(
     t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
     t.valid = 1
     return t
+
+
+@wp.func
+def load_grid_triangle(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    height1: int,
+    width1: int,
+    view: int,
+    i: int,
+    j: int,
+    k: int,
+) -> TriangleSetup:
+    """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from ``screen``;
+    ``valid`` is 0 as well when the cell is culled."""
+    if cell_keep[view, i, j] == wp.uint8(0):
+        t = TriangleSetup()
+        t.valid = 0
+        return t
+    a = screen[view, i, j + k]
+    b = screen[view, i + k, j + 1]
+    c = screen[view, i + 1, j]
+    return setup_grid_triangle(a, b, c, cell_keep, near, screen.shape[2], height1, width1, view, i, j, k)
 
 
 @wp.func
@@ -250,21 +274,37 @@ def rasterize_grid_kernel(
     out_large: wp.array(dtype=wp.vec4i),
     out_large_count: wp.array(dtype=wp.int32),
 ):
-    # One thread per triangle. A triangle whose bounding box exceeds ``large_pixels`` (magnified
-    # near the camera) is queued for rasterize_large_kernel, which spreads its pixels over many
-    # threads, unless the queue is full; the atomic min makes the result independent of who draws.
-    view, i, j, k = wp.tid()
-    t = setup_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-    if t.valid == 0:
+    # One thread per cell, drawing its two triangles (the four corners are read once). A triangle
+    # whose bounding box exceeds ``large_pixels`` (magnified near the camera) is queued for
+    # rasterize_large_kernel, which spreads its pixels over many threads, unless the queue is
+    # full; the atomic min makes the result independent of who draws.
+    view, i, j = wp.tid()
+    if cell_keep[view, i, j] == wp.uint8(0):
         return
-    if (t.x1 - t.x0 + 1) * (t.y1 - t.y0 + 1) > large_pixels and out_large.shape[0] > 0:
-        slot = wp.atomic_add(out_large_count, 0, 1)
-        if slot < out_large.shape[0]:
-            out_large[slot] = wp.vec4i(view, i, j, k)
-            return
-    for py in range(t.y0, t.y1 + 1):
-        for px in range(t.x0, t.x1 + 1):
-            cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+    p00 = screen[view, i, j]
+    p01 = screen[view, i, j + 1]
+    p10 = screen[view, i + 1, j]
+    p11 = screen[view, i + 1, j + 1]
+    width = screen.shape[2]
+    for k in range(2):
+        # corners in the module's order: k = 0: (i, j), (i, j+1), (i+1, j); k = 1: (i, j+1), (i+1, j+1), (i+1, j)
+        a = p00
+        b = p01
+        if k == 1:
+            a = p01
+            b = p11
+        t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+        if t.valid != 0:
+            queued = False
+            if (t.x1 - t.x0 + 1) * (t.y1 - t.y0 + 1) > large_pixels and out_large.shape[0] > 0:
+                slot = wp.atomic_add(out_large_count, 0, 1)
+                if slot < out_large.shape[0]:
+                    out_large[slot] = wp.vec4i(view, i, j, k)
+                    queued = True
+            if not queued:
+                for py in range(t.y0, t.y1 + 1):
+                    for px in range(t.x0, t.x1 + 1):
+                        cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
 
 
 @wp.kernel
@@ -283,7 +323,7 @@ def rasterize_large_kernel(
     if slot >= wp.min(large_count[0], large.shape[0]):
         return
     e = large[slot]
-    t = setup_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
+    t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
     box_width = t.x1 - t.x0 + 1
     n = box_width * (t.y1 - t.y0 + 1)
     lanes = RASTER_LANES
@@ -443,7 +483,8 @@ def rasterize_grid(
     out: wp.array | None = None,
     out_hits: wp.array | None = None,
 ) -> wp.array:
-    """Rasterise the grid mesh into view 1: one thread per (view, triangle), nearest surface wins.
+    """Rasterise the grid mesh into view 1, nearest surface wins: one thread per (view, cell),
+    drawing the cell's two triangles.
 
     Triangles whose pixel bounding box exceeds ``large_pixels`` (surfaces magnified near the
     camera can span the whole view) go to a second launch with ``RASTER_LANES`` threads each, so
@@ -491,7 +532,7 @@ def rasterize_grid(
         raise ShapeError("queue", f"a LargeTriangleQueue on {device}", f"one on {queue.entries.device}")
     queue.count.zero_()
     count_hits = int(out_hits is not None)
-    dims = (sizes["B"], sizes["H"] - 1, sizes["W"] - 1, 2)
+    dims = (sizes["B"], sizes["H"] - 1, sizes["W"] - 1)
     wp.launch(
         rasterize_grid_kernel,
         dim=dims,
