@@ -55,14 +55,6 @@ def float_bits(x: wp.float32) -> wp.uint32:
 
 
 @wp.func
-def grid_triangle_corners(i: int, j: int, k: int, width: int) -> wp.vec3i:
-    """Flat vertex indices (row·width + column) of triangle k of cell (i, j), in the module's order."""
-    if k == 0:
-        return wp.vec3i(i * width + j, i * width + j + 1, (i + 1) * width + j)
-    return wp.vec3i(i * width + j + 1, (i + 1) * width + j + 1, (i + 1) * width + j)
-
-
-@wp.func
 def edge_function(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, px: wp.int64, py: wp.int64) -> wp.int64:
     """Twice the signed area of (a, b, p): > 0 when p is on the left of a→b (y down, x right)."""
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
@@ -335,9 +327,11 @@ def rasterize_large_kernel(
 
 @wp.func
 def decode_triangle(key: wp.uint64, width: int) -> wp.vec3i:
+    """(i, j, k) of the triangle in a key: cell (i, j) of a grid ``width`` vertices wide, triangle k."""
     tri = int(key & _TRI_MASK)
-    cell = tri // 2
-    return grid_triangle_corners(cell // (width - 1), cell % (width - 1), tri % 2, width)
+    cell = tri >> 1
+    i = cell // (width - 1)
+    return wp.vec3i(i, cell - i * (width - 1), tri & 1)
 
 
 @wp.kernel
@@ -363,13 +357,14 @@ def resolve_pixels_kernel(
             out_attributes[view, y, x, ch] = 0.0
         return
     width = screen.shape[2]
-    corners = decode_triangle(key, width)
-    ra = corners[0] // width
-    ca = corners[0] % width
-    rb = corners[1] // width
-    cb = corners[1] % width
-    rc = corners[2] // width
-    cc = corners[2] % width
+    ijk = decode_triangle(key, width)
+    # corners (row, column) in the module's order: a = (i, j+k), b = (i+k, j+1), c = (i+1, j)
+    ra = ijk[0]
+    ca = ijk[1] + ijk[2]
+    rb = ijk[0] + ijk[2]
+    cb = ijk[1] + 1
+    rc = ijk[0] + 1
+    cc = ijk[1]
     a = screen[view, ra, ca]
     b = screen[view, rb, cb]
     c = screen[view, rc, cc]
@@ -425,10 +420,10 @@ def resolve_source_visibility_kernel(
     key = keys[view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5))]  # nearest pixel, ties up
     if key == _EMPTY:
         return
-    corners = decode_triangle(key, width)
-    a = screen[view, corners[0] // width, corners[0] % width]
-    b = screen[view, corners[1] // width, corners[1] % width]
-    c = screen[view, corners[2] // width, corners[2] % width]
+    ijk = decode_triangle(key, width)
+    a = screen[view, ijk[0], ijk[1] + ijk[2]]
+    b = screen[view, ijk[0] + ijk[2], ijk[1] + 1]
+    c = screen[view, ijk[0] + 1, ijk[1]]
     # depth of the winning surface at the vertex's exact position, against the vertex's own depth
     w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
     z_surface = 1.0 / (w[0] + w[1] + w[2])
