@@ -5,8 +5,9 @@ worker count of ``--workers-list`` (one CPU per Ray worker), each after a warm-u
 kernel compilation is not counted (Ray's start and the workers' backend loading are: they are
 part of a run). Prints pairs/s per configuration and the speed-up over one Ray worker.
 
-GPU mode (``--gpu``, for a GPU machine): the same with ``--device cuda`` and one Ray worker per
-GPU (``--workers-list`` counts GPUs), sampling ``nvidia-smi`` every 0.5 s to report the mean GPU
+GPU mode (``--gpu``, for a GPU machine): the same with ``--device cuda``; ``--workers-list``
+counts Ray workers, and where there are more workers than GPUs they share them (each actor
+reserves GPUs/workers of one), sampling ``nvidia-smi`` every 0.5 s to report the mean GPU
 utilisation and the peak memory of each run. ``--inpaint sd2 --inpaint-weights DIR`` and
 ``--matcher roma --matcher-weights FILE`` measure the paper's configuration when the weights are
 on the machine.
@@ -80,10 +81,10 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=8)
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--pairs-per-image", type=int, default=4)
-    parser.add_argument("--workers-list", type=int, nargs="+", default=[1, 2], help="Ray worker counts (GPUs with --gpu)")
+    parser.add_argument("--workers-list", type=int, nargs="+", default=[1, 2], help="Ray worker counts (sharing the GPUs with --gpu)")
     parser.add_argument("--threads", type=int, default=2, help="threads per process (RenderConfig.workers)")
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--gpu", action="store_true", help="device cuda, one Ray worker per GPU, nvidia-smi sampling")
+    parser.add_argument("--gpu", action="store_true", help="device cuda, Ray workers sharing the GPUs, nvidia-smi sampling")
     parser.add_argument("--inpaint", default="opencv")
     parser.add_argument("--inpaint-weights", default=None)
     parser.add_argument("--matcher", default="dis")
@@ -112,14 +113,18 @@ def main() -> None:
             rows.append(("local", 1, wall, result, extra))
         ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False,
                  **({} if args.gpu else {"num_cpus": max(args.workers_list)}))
+        gpus = int(ray.cluster_resources().get("GPU", 0)) if args.gpu else 0
         for n in args.workers_list:
-            cfg = dataclasses.replace(base, executor="ray", ray_workers=n, device="auto" if args.gpu else "cpu")
-            wall, result, extra = run_once(spec, tmp / f"ray{n}", cfg, n if args.gpu else None)
+            # more workers than GPUs share them: each actor reserves its fraction of a GPU
+            share = min(1.0, gpus / n) if gpus else 1.0
+            cfg = dataclasses.replace(base, executor="ray", ray_workers=n, ray_gpus_per_worker=share,
+                                      device="auto" if args.gpu else "cpu")
+            wall, result, extra = run_once(spec, tmp / f"ray{n}", cfg, max(1, gpus) if args.gpu else None)
             rows.append(("ray", n, wall, result, extra))
         ray.shutdown()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    unit = "GPUs" if args.gpu else "CPU workers"
+    unit = "GPU workers" if args.gpu else "CPU workers"
     print(f"demo:{args.images} at {args.size}², {args.pairs_per_image} pairs/image, inpaint {args.inpaint}, "
           f"matcher {args.matcher}, {args.threads} threads/process, device {'cuda' if args.gpu else 'cpu'}")
     print("pairs/s counts pairs processed (kept + rejected + filtered); wall time includes Ray's start and the workers' backend loading")

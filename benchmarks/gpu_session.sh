@@ -3,6 +3,8 @@
 # Expects warp in /tmp/site (see ../shared/tools/stage-warp.sh) and writes logs under $OUT.
 #   bash benchmarks/gpu_session.sh [tests|bench|all|quick]   (all: about 8 minutes; quick: about 4:
 #   the Warp-kernel tests, the CPU/CUDA bit check, 512² geometry and the event benchmark)
+#   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, see docs/PERFORMANCE.md; the render
+#   job against the number of Ray workers on the GPU, with its utilisation)
 set -uo pipefail
 what=${1:-all}
 out=${OUT:-/tmp/out}; mkdir -p "$out"
@@ -26,4 +28,12 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 2>&1 | tee "$out/geometry_graph.txt" | tail -5
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
+fi
+if [ "$what" = scale ]; then
+  if ! python -c "import ray" 2>/dev/null; then
+    mkdir -p /tmp/site && xz -dc .device/ray/ray-site.tar.xz | tar -x -C /tmp/site
+    python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2
+  fi
+  timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
+    --threads 4 --workers-list 1 2 4 2>&1 | tee "$out/scale.txt" | tail -16
 fi
