@@ -128,7 +128,7 @@ def main() -> None:
     print(f"demo:{args.images} at {args.size}², {args.pairs_per_image} pairs/image, inpaint {args.inpaint}, "
           f"matcher {args.matcher}, {args.threads} threads/process, device {'cuda' if args.gpu else 'cpu'}")
     print("pairs/s counts pairs processed (kept + rejected + filtered); wall time includes Ray's start and the workers' backend loading")
-    print(f"{'executor':<10}{unit:>12}{'wall s':>9}{'pairs':>7}{'written':>8}{'pairs/s':>9}{'speed-up':>10}")
+    print(f"{'executor':<10}{unit:>12}{'wall s':>9}{'pairs':>7}{'written':>8}{'pairs/s':>9}{'speed-up':>10}{'failures':>9}")
 
     def processed(result) -> int:
         return result.stats.kept + result.stats.rejected + result.stats.filtered
@@ -137,7 +137,10 @@ def main() -> None:
     for name, n, wall, result, extra in rows:
         rate = processed(result) / wall
         speed = f"{rate / one:.2f}x" if one else "-"
-        print(f"{name:<10}{n:>12}{wall:>9.2f}{processed(result):>7}{result.stats.pairs_written:>8}{rate:>9.2f}{speed:>10}  {extra}")
+        print(f"{name:<10}{n:>12}{wall:>9.2f}{processed(result):>7}{result.stats.pairs_written:>8}{rate:>9.2f}{speed:>10}"
+              f"{result.stats.failures:>9}  {extra}")
+        for source, stage, reason in result.failures[:3]:
+            print(f"    failure: {source} [{stage}] {reason}")
     print("stage seconds of the last run (summed over threads and workers):")
     last = rows[-1][3].stats
     n_pairs = max(1, last.kept + last.rejected + last.filtered)

@@ -3,3 +3,17 @@
 Another Warp project can import the ``@wp.func`` building blocks and launch the kernels in its
 own graphs; every kernel has exactly one host function here that checks shapes and launches it.
 """
+
+
+def load_kernels(device) -> None:
+    """Compile (or take from Warp's cache) and load every kernel module of this package on
+    ``device``, from the calling thread. Warp loads a module lazily on its first launch, and that
+    first load is not safe when several threads launch at once (a CUDA worker that starts a thread
+    pool crashed in it), so a multi-threaded caller loads them first."""
+    import warp as wp
+
+    from anymatch_warp.kernels import events, geometry, normals, raster
+
+    wp.init()
+    for module in (geometry, raster, normals, events):
+        wp.load_module(module, device=device)

@@ -36,6 +36,7 @@ SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
 SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
 RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel
+RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 _TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
@@ -254,6 +255,45 @@ def cover_pixel(
                 wp.atomic_add(out_hits, view, py, px, 1)
 
 
+@wp.func
+def clip_row_to_edge(span: wp.vec2d, sg: wp.int64, ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, sy: wp.int64) -> wp.vec2d:
+    """Narrow the column range ``span`` (pixels) of sample row ``sy`` (sub-pixel units) to where
+    edge a→b's function, sg·((bx−ax)(sy−ay) − (by−ay)(sx−ax)), can be ≥ 0. Conservative by a
+    pixel each side (float64 bounds); the exact integer test still decides every pixel left."""
+    dx = sg * (bx - ax)
+    dy = sg * (by - ay)
+    if dy == wp.int64(0):
+        if dx * (sy - ay) < wp.int64(0):
+            return wp.vec2d(wp.float64(1.0), wp.float64(0.0))  # the whole row is outside this edge
+        return span
+    edge_x = (wp.float64(ax) + wp.float64(dx) * wp.float64(sy - ay) / wp.float64(dy)) / wp.float64(SUBPIXEL_SCALE)
+    if dy > wp.int64(0):
+        return wp.vec2d(span[0], wp.min(span[1], edge_x + wp.float64(1.0)))
+    return wp.vec2d(wp.max(span[0], edge_x - wp.float64(1.0)), span[1])
+
+
+@wp.func
+def draw_triangle(
+    t: TriangleSetup, view: int, count_hits: int, out_keys: wp.array3d(dtype=wp.uint64), out_hits: wp.array3d(dtype=wp.int32)
+):
+    """Test the pixels of the triangle's box, row by row; rows of a wide box are first narrowed to
+    the columns the three edges allow, so a thin slanted triangle tests ~its own pixels, not its box."""
+    narrow = t.x1 - t.x0 >= 4
+    for py in range(t.y0, t.y1 + 1):
+        first = t.x0
+        last = t.x1
+        if narrow:
+            sy = wp.int64(py) << _SUBPIXEL_BITS
+            span = wp.vec2d(wp.float64(t.x0), wp.float64(t.x1))
+            span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, sy)
+            span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, sy)
+            span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, sy)
+            first = wp.max(t.x0, int(wp.ceil(span[0])))
+            last = wp.min(t.x1, int(wp.floor(span[1])))
+        for px in range(first, last + 1):
+            cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+
+
 @wp.kernel
 def rasterize_grid_kernel(
     screen: wp.array3d(dtype=wp.vec3),
@@ -294,9 +334,7 @@ def rasterize_grid_kernel(
                     out_large[slot] = wp.vec4i(view, i, j, k)
                     queued = True
             if not queued:
-                for py in range(t.y0, t.y1 + 1):
-                    for px in range(t.x0, t.x1 + 1):
-                        cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+                draw_triangle(t, view, count_hits, out_keys, out_hits)
 
 
 @wp.kernel
@@ -310,19 +348,21 @@ def rasterize_large_kernel(
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # ``lanes`` threads per queued triangle, striding over its bounding box
-    slot, lane = wp.tid()
-    if slot >= wp.min(large_count[0], large.shape[0]):
-        return
-    e = large[slot]
-    t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
-    box_width = t.x1 - t.x0 + 1
-    n = box_width * (t.y1 - t.y0 + 1)
-    lanes = RASTER_LANES
-    p = lane
-    while p < n:
-        cover_pixel(t, e[0], t.x0 + p % box_width, t.y0 + p // box_width, count_hits, out_keys, out_hits)
-        p += lanes
+    # ``RASTER_LANES`` threads per queued triangle, striding over its bounding box; the launch has
+    # a fixed number of groups that stride over the queue, so its size does not follow the capacity
+    group, lane = wp.tid()
+    n_queued = wp.min(large_count[0], large.shape[0])
+    slot = group
+    while slot < n_queued:
+        e = large[slot]
+        t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
+        box_width = t.x1 - t.x0 + 1
+        n = box_width * (t.y1 - t.y0 + 1)
+        p = lane
+        while p < n:
+            cover_pixel(t, e[0], t.x0 + p % box_width, t.y0 + p // box_width, count_hits, out_keys, out_hits)
+            p += RASTER_LANES
+        slot += RASTER_GROUPS
 
 
 @wp.func
@@ -463,7 +503,7 @@ def make_large_triangle_queue(capacity: int, *, device: Any = None) -> LargeTria
     return LargeTriangleQueue(wp.empty(int(capacity), dtype=wp.vec4i, device=device), wp.zeros(1, dtype=wp.int32, device=device))
 
 
-DEFAULT_QUEUE_CAPACITY = 1 << 16  # on CUDA; on the CPU (one thread runs everything) no second pass
+DEFAULT_QUEUE_CAPACITY = 1 << 20  # on CUDA (16 MiB); on the CPU (one thread runs everything) no second pass
 
 
 def rasterize_grid(
@@ -472,7 +512,7 @@ def rasterize_grid(
     *,
     size1: tuple[int, int],
     near: float = 1e-3,
-    large_pixels: int = 256,
+    large_pixels: int = 64,
     queue: LargeTriangleQueue | None = None,
     device: Any = None,
     out: wp.array | None = None,
@@ -539,7 +579,7 @@ def rasterize_grid(
     if capacity > 0:
         wp.launch(
             rasterize_large_kernel,
-            dim=(capacity, RASTER_LANES),
+            dim=(min(capacity, RASTER_GROUPS), RASTER_LANES),
             inputs=[s, m, float(near), count_hits, queue.entries, queue.count],
             outputs=[out, hits],
             device=device,

@@ -30,6 +30,7 @@ view-0 pixel lands on an inpainted view-1 pixel. The renderer's geometric overla
 from __future__ import annotations
 
 import hashlib
+import importlib
 import importlib.metadata
 import platform
 import re
@@ -397,15 +398,28 @@ def load_backends(config: RenderConfig, depth_mode: str) -> Backends:
     return Backends(depth, inpainter, matcher, normal, infrared, names)
 
 
-def package_versions() -> dict[str, str]:
-    """Versions of this package and the libraries that shape its output."""
+# distribution → the module it installs, whose ``__version__`` stands in where the distribution's
+# metadata is missing (a package copied or unpacked onto the path rather than pip-installed)
+_VERSIONED = {"anymatch-warp": "anymatch_warp", "warp-lang": "warp", "numpy": "numpy", "opencv-python-headless": "cv2",
+              "torch": "torch", "kornia": "kornia", "onnxruntime": "onnxruntime", "pillow": "PIL",
+              "scikit-image": "skimage"}
+
+
+def package_versions() -> dict[str, str | None]:
+    """Versions of this package and the libraries that shape its output (None: not installed)."""
+    import importlib.util
+    import sys
+
     out = {"python": platform.python_version()}
-    for dist in ("anymatch-warp", "warp-lang", "numpy", "opencv-python-headless", "torch", "kornia",
-                 "onnxruntime", "pillow", "scikit-image"):
+    for dist, module in _VERSIONED.items():
         try:
             out[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:
-            out[dist] = None
+            # the module's own __version__ (imported here if no stage has imported it yet)
+            found = sys.modules.get(module)
+            if found is None and importlib.util.find_spec(module) is not None:
+                found = importlib.import_module(module)
+            out[dist] = getattr(found, "__version__", None)
     return out
 
 
@@ -552,6 +566,9 @@ class Renderer:
         self.failures: list[tuple[str, str, str]] = []
         self._fail_lock = threading.Lock()
         self.device = device_name(config.device)
+        from anymatch_warp.kernels import load_kernels
+
+        load_kernels(self.device)  # before any thread pool launches
 
     def _fail(self, source: str, stage: str, exc: BaseException) -> None:
         if isinstance(exc, AnymatchError):
