@@ -246,3 +246,24 @@ def test_provenance_of_a_run_with_a_model(tmp_path):
     assert prov["counts"]["pairs"] == 2
     r = invoke("render", *args, "--licence", "depth")
     assert r.exit_code == 2 and "STAGE=SPDX" in r.output
+
+
+def test_versions_without_distribution_metadata(monkeypatch):
+    """A library unpacked onto the path (no dist-info) still reports its module's __version__."""
+    import importlib.metadata
+
+    import warp as wp
+
+    from anymatch_warp.pipeline.render import package_versions
+
+    real = importlib.metadata.version
+
+    def version(dist):
+        if dist in ("warp-lang", "numpy"):
+            raise importlib.metadata.PackageNotFoundError(dist)
+        return real(dist)
+
+    monkeypatch.setattr(importlib.metadata, "version", version)
+    got = package_versions()
+    assert got["warp-lang"] == wp.__version__ and got["numpy"] == np.__version__
+    assert got["torch"] == real("torch")
