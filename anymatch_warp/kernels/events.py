@@ -420,15 +420,21 @@ def homography_log_frames_kernel(
         q = inverse[b, k] * wp.vec3d(wp.float64(x), wp.float64(y), wp.float64(1.0))
         sx = q[0] / q[2]
         sy = q[1] / q[2]
-        inside = wp.isfinite(sx) and wp.isfinite(sy)
-        inside = inside and sx >= wp.float64(0.0) and sx <= xmax and sy >= wp.float64(0.0) and sy <= ymax
+        finite = wp.isfinite(sx) and wp.isfinite(sy)
+        inside = finite and sx >= wp.float64(0.0) and sx <= xmax and sy >= wp.float64(0.0) and sy <= ymax
+        if not inside:
+            inside_all = False
         value = wp.float64(0.0)
-        if inside:
+        if finite:
+            # outside the image the sample is clamped to its border (the pixel is masked anyway,
+            # but the frames stay continuous for callers that ignore the mask)
+            cx = wp.clamp(sx, wp.float64(0.0), xmax)
+            cy = wp.clamp(sy, wp.float64(0.0), ymax)
             # x0 clamped to W−2 so x = W−1 is reached with weight 1 (exact at every pixel centre)
-            x0 = wp.min(wp.floor(sx), wp.float64(width - 2))
-            y0 = wp.min(wp.floor(sy), wp.float64(height - 2))
-            wx = sx - x0
-            wy = sy - y0
+            x0 = wp.min(wp.floor(cx), wp.float64(width - 2))
+            y0 = wp.min(wp.floor(cy), wp.float64(height - 2))
+            wx = cx - x0
+            wy = cy - y0
             i = int(x0)
             j = int(y0)
             v00 = wp.float64(luminance[b, j, i])
@@ -437,8 +443,6 @@ def homography_log_frames_kernel(
             v11 = wp.float64(luminance[b, j + 1, i + 1])
             one = wp.float64(1.0)
             value = (one - wy) * ((one - wx) * v00 + wx * v01) + wy * ((one - wx) * v10 + wx * v11)
-        else:
-            inside_all = False
         # the sample is rounded to float32 first (a float32 image), the log taken in float64 and
         # rounded once, so CPU and CUDA agree even where their float32 logs would differ by an ulp
         out_frames[b, k, y, x] = wp.float32(wp.log(wp.float64(wp.float32(value)) + log_eps))
@@ -774,7 +778,8 @@ def homography_log_frames(
 
     Returns:
         (frames, mask): the log frames, and ``mask`` True where the sample of every frame lies
-        inside the image (elsewhere the frame holds ln(ε) and the pixel should emit nothing).
+        inside the image; elsewhere the frame holds the sample clamped to the image border (ln(ε)
+        where the homography sends the pixel to infinity) and the pixel should emit nothing.
     """
     dev = same_device({"luminance": luminance}, device)
     lum = to_warp(luminance, "luminance", wp.float32, dev)
