@@ -523,6 +523,42 @@ def verify(ctx: click.Context, out: Path, tolerance: float, depth_tolerance: flo
         ctx.exit(EXIT_NOTHING)
 
 
+@cli.command()
+@click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["loftr", "roma", "wds"]), required=True, help="loftr: LoFTR/EfficientLoFTR MegaDepth scene_info .npz files and train_list.txt; roma: RoMa/DKM prep_scene_info .npy files; wds: WebDataset tar shards of every file of each pair.")
+@click.option("--dest", type=click.Path(file_okay=False, path_type=Path), default=None, help="Folder to write (default OUT/index/loftr, OUT for roma, OUT/index/wds).")
+@click.option("--modalities", default="rgb", show_default=True, help="loftr/roma: comma-separated view-0 modalities (rgb, ir, depth, normal, event), each in scenes of its own.")
+@click.option("--pairs-per-scene", type=int, default=100, show_default=True, help="loftr/roma: pairs per scene (the trainers sample scenes evenly).")
+@click.option("--pairs-per-shard", type=int, default=1000, show_default=True, help="wds: pairs per tar shard.")
+@click.option("--data-root", type=click.Path(file_okay=False, path_type=Path), default=None, help="loftr/roma: the folder the trainer's data root will name; paths in the index are relative to it (default OUT).")
+@click.option("--include-rejected", is_flag=True, default=False, help="Export the pairs SGCV rejected too (written with --write-rejected), not only kept ones.")
+@click.pass_context
+def export(ctx: click.Context, out: Path, fmt: str, dest: Path | None, modalities: str, pairs_per_scene: int,
+           pairs_per_shard: int, data_root: Path | None, include_rejected: bool) -> None:
+    """Index or pack OUT for training code: LoFTR / RoMa scene infos over the pair folders, or
+    WebDataset shards (docs/LOADER.md). One line on stdout says what was written.
+
+    Exit codes: 0 written; 2 bad input.
+    """
+    from anymatch_warp.data import PairFilter
+    from anymatch_warp.export import describe_export, export_loftr, export_roma, export_webdataset
+
+    console = Console()
+    pair_filter = PairFilter(kept=None if include_rejected else True)
+    try:
+        if fmt == "wds":
+            result = export_webdataset(out, dest, pair_filter=pair_filter, pairs_per_shard=pairs_per_shard)
+        else:
+            run = export_loftr if fmt == "loftr" else export_roma
+            result = run(out, dest, modalities=tuple(m.strip() for m in modalities.split(",") if m.strip()),
+                         pair_filter=pair_filter, pairs_per_scene=pairs_per_scene, data_root=data_root)
+    except (AnymatchError, OSError) as exc:
+        console.line(f"error: {exc}")
+        ctx.exit(EXIT_USAGE)
+        return
+    click.echo(describe_export(result))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point (``anymatch-warp``)."""
     cli.main(args=argv, prog_name="anymatch-warp")

@@ -23,12 +23,22 @@ depth through h5py; h5py is needed here too: ``pip install h5py``).
   (its ``warp_kpts`` maps normalised coordinates to [0.5, W − 0.5]), so its intrinsics are
   shifted by +0.5 px in cx and cy.
 
+- ``export_webdataset``: ``DEST/<prefix>-000000.tar``, … WebDataset shards of ``pairs_per_shard``
+  pairs each, in manifest order: every file of a pair under the sample key (the pair id with
+  ``.`` made ``_``, since WebDataset's key ends at the first dot), named as in the pair folder
+  (``KEY.image0.png``, ``KEY.corr1to0.npy``, ``KEY.meta.json``, …), plus ``KEY.manifest.json``,
+  the pair's manifest row. ``DEST/shards.json`` lists the shards. The tar members carry fixed
+  dates and owners, so the same pairs give the same bytes.
+
 docs/LOADER.md says how to point the trainers' configs at the result.
 """
 
 from __future__ import annotations
 
+import io
+import json
 import os
+import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -57,6 +67,7 @@ class ExportResult:
     list_path: Path | None = None
     pairs_per_modality: dict[str, int] = field(default_factory=dict)
     depth_files: int = 0
+    kind: str = "scene"  # what ``scenes`` holds: "scene" index files or WebDataset "shard"s
 
 
 def _h5py():
@@ -268,10 +279,89 @@ def export_roma(
     return result
 
 
+def _sample_key(pair_id: str) -> str:
+    return pair_id.replace(".", "_")
+
+
+def _tar_member(archive: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode = len(data), 0, 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    archive.addfile(info, io.BytesIO(data))
+
+
+def export_webdataset(
+    root: str | Path,
+    dest: str | Path | None = None,
+    *,
+    pair_filter: PairFilter | dict = PairFilter(),
+    pairs_per_shard: int = 1000,
+    shard_prefix: str = "anymatch",
+) -> ExportResult:
+    """Pack the pairs of OUT folder ``root`` into WebDataset tar shards (module doc).
+
+    Args:
+        root: the OUT folder.
+        dest: the folder of the shards; default ``root/index/wds``.
+        pair_filter: which manifest rows (default: kept pairs).
+        pairs_per_shard: pairs (samples) per tar file.
+        shard_prefix: shard names are ``{prefix}-{k:06d}.tar``.
+
+    Returns:
+        ExportResult with ``kind`` "shard": ``scenes`` the tar files, ``list_path`` shards.json,
+        ``pairs_per_modality`` the pairs per view-0 modality present.
+
+    Raises:
+        ConfigError: bad options. InputError: no manifest, or a file a row names is missing.
+    """
+    root = Path(root)
+    if isinstance(pairs_per_shard, bool) or not isinstance(pairs_per_shard, (int, np.integer)) or pairs_per_shard < 1:
+        raise ConfigError(f"pairs_per_shard: expected an integer ≥ 1, got {pairs_per_shard!r}")
+    _check_options(("rgb",), 1, shard_prefix)
+    if not isinstance(pair_filter, PairFilter):
+        pair_filter = PairFilter.from_dict(pair_filter)
+    records = select_pairs(read_manifest(root), pair_filter)
+    dest = Path(dest) if dest is not None else root / "index" / "wds"
+    dest.mkdir(parents=True, exist_ok=True)
+    keys = [_sample_key(r.pair_id) for r in records]
+    if len(set(keys)) != len(keys):
+        raise InputError(root / "manifest.jsonl", "two pair ids map to one WebDataset key (they differ only in '.' vs '_')")
+    result = ExportResult(dest, kind="shard", pairs_per_modality={m: 0 for m in MODALITIES})
+    listing = []
+    for k, start in enumerate(range(0, len(records), pairs_per_shard)):
+        chunk = records[start : start + pairs_per_shard]
+        path = dest / f"{shard_prefix}-{k:06d}.tar"
+
+        def save(tmp: Path, chunk=chunk) -> None:
+            with tarfile.open(tmp, "w", format=tarfile.PAX_FORMAT) as archive:
+                for record in chunk:
+                    key = _sample_key(record.pair_id)
+                    for rel in sorted(set(record.row.get("files", {}).values())):
+                        file = root / rel
+                        if not file.is_file():
+                            raise InputError(file, f"named by pair {record.pair_id} in the manifest but missing")
+                        _tar_member(archive, f"{key}.{Path(rel).name}", file.read_bytes())
+                    _tar_member(archive, f"{key}.manifest.json", json.dumps(record.row, sort_keys=True).encode())
+
+        _save_atomically(path, save)
+        result.scenes.append(path)
+        listing.append({"shard": path.name, "pairs": len(chunk), "first": chunk[0].pair_id, "last": chunk[-1].pair_id})
+        for record in chunk:
+            for m in MODALITIES:
+                result.pairs_per_modality[m] += MODALITY_FILES[m] in record.files
+    result.pairs_per_modality = {m: n for m, n in result.pairs_per_modality.items() if n}
+    result.list_path = dest / "shards.json"
+    result.list_path.write_text(json.dumps({"format_version": 1, "pairs": len(records), "shards": listing}, indent=1) + "\n")
+    return result
+
+
 def describe_export(result: ExportResult) -> str:
     """One line describing an export, for a CLI to print."""
     counts = ", ".join(f"{m}: {n}" for m, n in result.pairs_per_modality.items())
+    if result.kind == "shard":
+        return f"{len(result.scenes)} shard(s) in {result.dest} (pairs with each view-0 modality: {counts or 'none'})"
     return f"{len(result.scenes)} scene(s) in {result.dest} ({counts} pairs; {result.depth_files} depth .h5 written)"
 
 
-__all__ = ["ExportResult", "describe_export", "export_loftr", "export_roma"]
+__all__ = ["ExportResult", "describe_export", "export_loftr", "export_roma", "export_webdataset"]

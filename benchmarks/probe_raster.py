@@ -1,6 +1,9 @@
-"""Where rasterize_grid's time goes at 512², B = 64: per-view cost, queue use, large_pixels.
+"""Where rasterize_grid's time goes at 512², B = 64 (a CUDA diagnostic, not a benchmark table):
+each CUDA activity of one call (memsets, the per-cell launch, the large-triangle launch) from
+Warp's activity timing, the queue's use against ``large_pixels`` and its capacity, and the
+spread of the cost over the views (each view rasterised alone).
 
-    python benchmarks/probe_raster.py
+    PYTHONPATH=benchmarks python benchmarks/probe_raster.py
 """
 
 from __future__ import annotations
@@ -19,13 +22,17 @@ def main() -> None:
     stage.run()
     d = stage.device
     print(f"queued large triangles: {int(stage.queue.count.numpy()[0])} (capacity {stage.queue.entries.shape[0]})")
+    for _ in range(3):  # the last of three calls, after warm-up
+        with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
+            raster.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=stage.queue, device=d, out=stage.keys)
+    for r in timer.timing_results:
+        print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
     for capacity in (1 << 16, 1 << 20):
         queue = raster.make_large_triangle_queue(capacity, device=d)
         for large in (16, 32, 64, 128, 256, 1024):
             ms = time_it(lambda: raster.rasterize_grid(stage.screen, stage.cells, size1=(size, size), large_pixels=large,
                                                        queue=queue, device=d, out=stage.keys), "cuda:0", 2, 10)
             print(f"capacity {capacity:>8} large_pixels {large:>6}: {ms:7.2f} ms  queued {int(queue.count.numpy()[0])}")
-    return
     # per view: each view alone
     costs = []
     for v in range(b):

@@ -155,3 +155,54 @@ def test_bad_options(out, monkeypatch):
     monkeypatch.setitem(sys.modules, "h5py", None)
     with pytest.raises(ConfigError, match="h5py"):
         export_roma(root)
+
+
+def test_webdataset_shards(out, tmp_path):
+    import io
+    import tarfile
+
+    from anymatch_warp.export import export_webdataset
+
+    root, rows = out
+    kept = [pid for pid, r in rows.items() if r["kept"]]
+    result = export_webdataset(root, tmp_path / "wds", pairs_per_shard=2)
+    assert result.kind == "shard" and len(result.scenes) == 2  # 4 kept pairs in shards of 2
+    listing = json.loads(result.list_path.read_text())
+    assert listing["pairs"] == 4 and [s["pairs"] for s in listing["shards"]] == [2, 2]
+    samples = {}
+    for shard in result.scenes:
+        with tarfile.open(shard) as archive:
+            for member in archive.getmembers():
+                key, name = member.name.split(".", 1)  # WebDataset's split: the key ends at the first dot
+                samples.setdefault(key, {})[name] = archive.extractfile(member).read()
+    assert sorted(samples) == sorted(kept)
+    for pid in kept:
+        row = rows[pid]
+        sample = samples[pid]
+        assert set(sample) == {os.path.basename(rel) for rel in row["files"].values()} | {"manifest.json"}
+        for rel in row["files"].values():
+            assert sample[os.path.basename(rel)] == (root / rel).read_bytes()
+        assert json.loads(sample["manifest.json"])["pair_id"] == pid
+        np.testing.assert_array_equal(np.load(io.BytesIO(sample["corr1to0.npy"])), np.load(root / row["files"]["corr1to0"]))
+    again = export_webdataset(root, tmp_path / "wds2", pairs_per_shard=2)
+    assert [p.read_bytes() for p in again.scenes] == [p.read_bytes() for p in result.scenes]
+    everything = export_webdataset(root, tmp_path / "all", pair_filter={"kept": None}, pairs_per_shard=100)
+    assert json.loads(everything.list_path.read_text())["pairs"] == 5 and "shard(s)" in describe_export(everything)
+    with pytest.raises(ConfigError):
+        export_webdataset(root, tmp_path / "bad", pairs_per_shard=0)
+
+
+def test_export_command(out, tmp_path):
+    from click.testing import CliRunner
+
+    from anymatch_warp.cli import cli
+
+    root, rows = out
+    r = CliRunner().invoke(cli, ["export", str(root), "--format", "wds", "--dest", str(tmp_path / "w"), "--include-rejected"])
+    assert r.exit_code == 0, r.output
+    assert "1 shard(s)" in r.output and json.loads((tmp_path / "w" / "shards.json").read_text())["pairs"] == 5
+    r = CliRunner().invoke(cli, ["export", str(root), "--format", "loftr", "--dest", str(tmp_path / "l"), "--modalities", "rgb,ir"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "l" / "train_list.txt").is_file()
+    r = CliRunner().invoke(cli, ["export", str(root), "--format", "loftr", "--modalities", "sonar", "--dest", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "modalities" in r.output
