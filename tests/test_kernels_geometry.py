@@ -185,16 +185,17 @@ def test_cpu_and_cuda_results_are_bit_identical():
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("large_pixels, capacity", [(1, 1 << 12), (4, 10), (256, 1 << 12)])
-def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity):
+@pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
+def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
     """Queued triangles (drawn by many threads) and overflow (drawn by their own thread) give the
     same keys and hit counts as the one-thread-per-triangle pass, on a scene whose camera moves
-    close to the surface so that some triangles cover many pixels."""
-    h = w = 24
+    close to the surface so that some triangles cover many pixels. At 160², 2× magnified, more
+    triangles are queued than the second launch has groups, so its groups stride over the queue."""
+    h = w = size
     depth = smooth_depth(rng, 2, h, w, 1.0, 1.02)
     K = random_intrinsics(rng, 2, h, w, f=(0.9, 1.0), c=(0.5, 0.5))
     T = random_poses(rng, 2, angle=0.05, trans=0.0)
-    T[:, 2, 3] = -0.92  # towards the surface: ~10× magnification, boxes of 100+ pixels > RASTER_LANES
+    T[:, 2, 3] = -0.92 if size < 100 else -0.5  # towards the surface: ~10× (boxes of 100+ pixels > RASTER_LANES) or 2×
     screen = geometry.project_grid_vertices(depth, K.astype(np.float32), T.astype(np.float32), K.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
     plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
@@ -209,5 +210,8 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     if large_pixels == 4:
         assert queued > capacity  # some triangles overflowed the queue and were drawn by their own thread
     assert (plain.numpy() != raster.EMPTY_KEY).mean() > 0.9
+    if size > 100:
+        assert raster.RASTER_GROUPS < queued <= capacity
+        return
     s_np = screen.numpy()
     assert np.ptp(s_np[0, :2, :2, 0]) > 8  # neighbouring vertices ≥ 8 px apart: boxes beyond the lane count
