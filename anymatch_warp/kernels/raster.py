@@ -273,25 +273,37 @@ def clip_row_to_edge(span: wp.vec2d, sg: wp.int64, ax: wp.int64, ay: wp.int64, b
 
 
 @wp.func
-def draw_triangle(
-    t: TriangleSetup, view: int, count_hits: int, out_keys: wp.array3d(dtype=wp.uint64), out_hits: wp.array3d(dtype=wp.int32)
+def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
+    """First and last pixel column of row ``py`` of the triangle's box that can be covered: the
+    box's columns, narrowed to the span the three edges allow when the box is wide (so a thin
+    slanted triangle tests about its own pixels, not its box). The exact test still decides."""
+    if t.x1 - t.x0 < 4:
+        return wp.vec2i(t.x0, t.x1)
+    sy = wp.int64(py) << _SUBPIXEL_BITS
+    span = wp.vec2d(wp.float64(t.x0), wp.float64(t.x1))
+    span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, sy)
+    span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, sy)
+    span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, sy)
+    return wp.vec2i(wp.max(t.x0, int(wp.ceil(span[0]))), wp.min(t.x1, int(wp.floor(span[1]))))
+
+
+@wp.func
+def draw_triangle_rows(
+    t: TriangleSetup,
+    view: int,
+    first_row: int,
+    row_step: int,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
 ):
-    """Test the pixels of the triangle's box, row by row; rows of a wide box are first narrowed to
-    the columns the three edges allow, so a thin slanted triangle tests ~its own pixels, not its box."""
-    narrow = t.x1 - t.x0 >= 4
-    for py in range(t.y0, t.y1 + 1):
-        first = t.x0
-        last = t.x1
-        if narrow:
-            sy = wp.int64(py) << _SUBPIXEL_BITS
-            span = wp.vec2d(wp.float64(t.x0), wp.float64(t.x1))
-            span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, sy)
-            span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, sy)
-            span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, sy)
-            first = wp.max(t.x0, int(wp.ceil(span[0])))
-            last = wp.min(t.x1, int(wp.floor(span[1])))
-        for px in range(first, last + 1):
+    """Test the pixels of rows first_row, first_row + row_step, … of the triangle's box."""
+    py = first_row
+    while py <= t.y1:
+        cols = row_columns(t, py)
+        for px in range(cols[0], cols[1] + 1):
             cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+        py += row_step
 
 
 @wp.kernel
@@ -334,7 +346,7 @@ def rasterize_grid_kernel(
                     out_large[slot] = wp.vec4i(view, i, j, k)
                     queued = True
             if not queued:
-                draw_triangle(t, view, count_hits, out_keys, out_hits)
+                draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
 
 
 @wp.kernel
@@ -348,20 +360,18 @@ def rasterize_large_kernel(
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # ``RASTER_LANES`` threads per queued triangle, striding over its bounding box; the launch has
-    # a fixed number of groups that stride over the queue, so its size does not follow the capacity
+    # ``RASTER_LANES`` threads per queued triangle, each taking every RASTER_LANES-th row of its
+    # box, narrowed to the row's span: a magnified sliver (a vertex near the near plane can make
+    # a box of the whole view) costs its rows, not its box. The launch has a fixed number of
+    # groups that stride over the queue, so its size does not follow the capacity.
     group, lane = wp.tid()
     n_queued = wp.min(large_count[0], large.shape[0])
     slot = group
     while slot < n_queued:
         e = large[slot]
         t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
-        box_width = t.x1 - t.x0 + 1
-        n = box_width * (t.y1 - t.y0 + 1)
-        p = lane
-        while p < n:
-            cover_pixel(t, e[0], t.x0 + p % box_width, t.y0 + p // box_width, count_hits, out_keys, out_hits)
-            p += RASTER_LANES
+        if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
+            draw_triangle_rows(t, e[0], t.y0 + lane, RASTER_LANES, count_hits, out_keys, out_hits)
         slot += RASTER_GROUPS
 
 
