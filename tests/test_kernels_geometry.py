@@ -121,6 +121,30 @@ def test_rasterize_matches_brute_force_reference(device, rng):
     assert (~empty).sum() > 0.5 * empty.size
 
 
+@pytest.mark.parametrize("queued", [False, True])
+def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
+    """Triangles magnified ~6× (boxes many columns wide, so their rows are narrowed to the edges'
+    span, by one thread or, queued, by many) cover exactly the reference's pixels."""
+    h, w, size1 = 8, 9, (40, 44)
+    depth = smooth_depth(rng, 2, h, w, 1.0, 1.3)
+    K0 = random_intrinsics(rng, 2, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
+    K1 = random_intrinsics(rng, 2, *size1, f=(5.0, 6.0), c=(0.45, 0.55))
+    T = random_poses(rng, 2, angle=0.3, trans=0.05)  # slanted: thin triangles across many rows
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
+    queue = raster.make_large_triangle_queue(1 << 10 if queued else 0, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=8, queue=queue, device=device, out_hits=hits).numpy()
+    s_np = screen.numpy()
+    widths = np.ptp(s_np[..., 0], axis=2)  # the view-1 span of each grid row: ~6 px per cell
+    assert np.median(widths) > 5 * (w - 1)
+    winner, zbuf, ref_hits = ref.rasterize(s_np, cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
+    np.testing.assert_array_equal(hits.numpy(), ref_hits)
+    assert int(queue.count.numpy()[0]) > 0 if queued else True
+    assert (ref_hits > 0).mean() > 0.3
+
+
 def test_resolve_matches_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
     attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], 4)).astype(np.float32)

@@ -36,6 +36,7 @@ SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
 SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
 RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel
+NARROW_COLUMNS = 4  # a box whose last and first columns differ by at least this has its rows narrowed
 RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
@@ -138,6 +139,17 @@ class TriangleSetup:
     b: wp.vec3
     c: wp.vec3
     tri: wp.uint64
+    slope_ab: wp.float64
+    slope_bc: wp.float64
+    slope_ca: wp.float64
+
+
+@wp.func
+def edge_slope(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64) -> wp.float64:
+    """dx/dy of edge a→b (0 for a horizontal edge, whose rows are decided without it)."""
+    if by == ay:
+        return wp.float64(0.0)
+    return wp.float64(bx - ax) / wp.float64(by - ay)
 
 
 @wp.func
@@ -198,6 +210,13 @@ def setup_grid_triangle(
     t.b = b
     t.c = c
     t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
+    t.slope_ab = wp.float64(0.0)
+    t.slope_bc = wp.float64(0.0)
+    t.slope_ca = wp.float64(0.0)
+    if t.x1 - t.x0 >= NARROW_COLUMNS:  # rows will be narrowed: one division per edge, not per row
+        t.slope_ab = edge_slope(t.ax, t.ay, t.bx, t.by)
+        t.slope_bc = edge_slope(t.bx, t.by, t.cx, t.cy)
+        t.slope_ca = edge_slope(t.cx, t.cy, t.ax, t.ay)
     t.valid = 1
     return t
 
@@ -256,17 +275,20 @@ def cover_pixel(
 
 
 @wp.func
-def clip_row_to_edge(span: wp.vec2d, sg: wp.int64, ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, sy: wp.int64) -> wp.vec2d:
+def clip_row_to_edge(
+    span: wp.vec2d, sg: wp.int64, ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, slope: wp.float64, sy: wp.int64
+) -> wp.vec2d:
     """Narrow the column range ``span`` (pixels) of sample row ``sy`` (sub-pixel units) to where
-    edge a→b's function, sg·((bx−ax)(sy−ay) − (by−ay)(sx−ax)), can be ≥ 0. Conservative by a
-    pixel each side (float64 bounds); the exact integer test still decides every pixel left."""
+    edge a→b's function, sg·((bx−ax)(sy−ay) − (by−ay)(sx−ax)), can be ≥ 0; ``slope`` is the
+    edge's dx/dy. Conservative by a pixel each side (float64 bounds, errors far below a pixel);
+    the exact integer test still decides every pixel left."""
     dx = sg * (bx - ax)
     dy = sg * (by - ay)
     if dy == wp.int64(0):
         if dx * (sy - ay) < wp.int64(0):
             return wp.vec2d(wp.float64(1.0), wp.float64(0.0))  # the whole row is outside this edge
         return span
-    edge_x = (wp.float64(ax) + wp.float64(dx) * wp.float64(sy - ay) / wp.float64(dy)) / wp.float64(SUBPIXEL_SCALE)
+    edge_x = (wp.float64(ax) + slope * wp.float64(sy - ay)) / wp.float64(SUBPIXEL_SCALE)
     if dy > wp.int64(0):
         return wp.vec2d(span[0], wp.min(span[1], edge_x + wp.float64(1.0)))
     return wp.vec2d(wp.max(span[0], edge_x - wp.float64(1.0)), span[1])
@@ -277,13 +299,13 @@ def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
     """First and last pixel column of row ``py`` of the triangle's box that can be covered: the
     box's columns, narrowed to the span the three edges allow when the box is wide (so a thin
     slanted triangle tests about its own pixels, not its box). The exact test still decides."""
-    if t.x1 - t.x0 < 4:
+    if t.x1 - t.x0 < NARROW_COLUMNS:
         return wp.vec2i(t.x0, t.x1)
     sy = wp.int64(py) << _SUBPIXEL_BITS
     span = wp.vec2d(wp.float64(t.x0), wp.float64(t.x1))
-    span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, sy)
-    span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, sy)
-    span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, sy)
+    span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, t.slope_ab, sy)
+    span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, t.slope_bc, sy)
+    span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, t.slope_ca, sy)
     return wp.vec2i(wp.max(t.x0, int(wp.ceil(span[0]))), wp.min(t.x1, int(wp.floor(span[1]))))
 
 
