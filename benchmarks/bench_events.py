@@ -24,7 +24,8 @@ and motions per call, images per second:
   luminance, ``homography_log_frames``, the count and ``polarity_frames`` (``simulate_batch``
   without lists);
 - ``img→lists``: the same with the sorted event lists (count, scan, fill, two sorts).
-Each is checked against single-image runs of the same samples in the same run (same bits).
+Each is checked against single-image runs of the same samples in the same run (same bits). On
+CUDA the event list is also checked against the CPU's from the same frames (same bits).
 
 Usage: ``python benchmarks/bench_events.py [--quick] [--size 512] [--steps 10] [--repeats 10]``.
 """
@@ -188,6 +189,12 @@ def bench_device(device: str, size: int, steps: int, threshold: float, warmup: i
         raise SystemExit(f"{device}: Warp and torch disagree (events {len(w)} vs {len(t)}, max |Δt| {dt}, frames equal {frames_same})")
     n = len(w)
     rows = []
+    if device != "cpu":  # the same frames on the CPU: the same events, bit for bit
+        c = to_stream(simulate_events(L.cpu(), times, threshold, threshold, device="cpu"))
+        same_cpu = all(getattr(c, k).tobytes() == getattr(w, k).tobytes() for k in ("x", "y", "t", "p"))
+        if not same_cpu:
+            raise SystemExit(f"{device}: events differ from the CPU's ({len(w)} vs {len(c)})")
+        rows.append((device, "agreement", "cpu=cuda", n, 0.0, None, "identical bits"))
     for what, fn_w, fn_t, unit in (
         ("events", warp_events, torch_events, "events"),
         ("polarity frame", warp_frame, torch_frame, "images"),
