@@ -227,7 +227,9 @@ class RayExecutor:
 
     def _fail_chunk(self, chunk: _Chunk, exc: BaseException) -> None:
         r = self.renderer
-        reason = f"the Ray worker died {chunk.attempts} times on this batch ({type(exc).__name__})"
+        from anymatch_warp.pipeline.backends import one_line_reason
+
+        reason = f"the Ray worker died {chunk.attempts} times on this batch ({type(exc).__name__}: {one_line_reason(exc, 160)})"
         for w in chunk.items:
             r.writer.append_row(FAILURES, {"source": str(w.source), "stage": "worker", "reason": reason})
             r.failures.append((w.source, "worker", reason))
