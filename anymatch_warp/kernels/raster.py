@@ -118,7 +118,9 @@ def snap(v: float) -> wp.int64:
 @wp.struct
 class TriangleSetup:
     """One grid triangle ready to rasterise: snapped corners, orientation, which edges lie on the
-    mesh boundary, its pixel bounding box in view 1, and its float corners for depth."""
+    mesh boundary, its pixel bounding box in view 1, and from its float corners what the depth
+    test needs per pixel (corner a, the edges a→b and a→c, 1/area and 1/z of the corners), so a
+    covered pixel costs one division."""
 
     valid: int
     ax: wp.int64
@@ -135,9 +137,11 @@ class TriangleSetup:
     x1: int
     y0: int
     y1: int
-    a: wp.vec3
-    b: wp.vec3
-    c: wp.vec3
+    origin: wp.vec2
+    e1: wp.vec2
+    e2: wp.vec2
+    inv_area: float
+    inv_z: wp.vec3
     tri: wp.uint64
     slope_ab: wp.float64
     slope_bc: wp.float64
@@ -206,9 +210,12 @@ def setup_grid_triangle(
     t.y1 = wp.min(height1 - 1, int(wp.max(wp.max(t.ay, t.by), t.cy) >> _SUBPIXEL_BITS))
     if t.x0 > t.x1 or t.y0 > t.y1:
         return t
-    t.a = a
-    t.b = b
-    t.c = c
+    # as screen_barycentrics and perspective_weights compute them, with the divisions hoisted
+    t.origin = wp.vec2(a[0], a[1])
+    t.e1 = wp.vec2(b[0] - a[0], b[1] - a[1])
+    t.e2 = wp.vec2(c[0] - a[0], c[1] - a[1])
+    t.inv_area = 1.0 / (t.e1[0] * t.e2[1] - t.e1[1] * t.e2[0])
+    t.inv_z = wp.vec3(1.0 / a[2], 1.0 / b[2], 1.0 / c[2])
     t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
     t.slope_ab = wp.float64(0.0)
     t.slope_bc = wp.float64(0.0)
@@ -265,8 +272,11 @@ def cover_pixel(
         and edge_includes(sg * edge_function(t.bx, t.by, t.cx, t.cy, sx, sy), sg * (t.cx - t.bx), sg * (t.cy - t.by), t.boundary_bc != 0)
         and edge_includes(sg * edge_function(t.cx, t.cy, t.ax, t.ay, sx, sy), sg * (t.ax - t.cx), sg * (t.ay - t.cy), t.boundary_ca != 0)
     ):
-        w = perspective_weights(screen_barycentrics(t.a, t.b, t.c, float(px), float(py)), t.a, t.b, t.c)
-        z = 1.0 / (w[0] + w[1] + w[2])
+        dx = float(px) - t.origin[0]
+        dy = float(py) - t.origin[1]
+        lb = (dx * t.e2[1] - dy * t.e2[0]) * t.inv_area
+        lc = (t.e1[0] * dy - t.e1[1] * dx) * t.inv_area
+        z = 1.0 / ((1.0 - lb - lc) * t.inv_z[0] + lb * t.inv_z[1] + lc * t.inv_z[2])
         if z > 0.0 and z < 3.0e38:
             key = (wp.uint64(float_bits(z)) << _SHIFT) | t.tri
             wp.atomic_min(out_keys, view, py, px, key)
