@@ -228,7 +228,7 @@ def bench_batched(device: str, size: int, steps: int, batches: list[int], warmup
         shifts = np.stack([p["motion"]["corner_shift"] for p in given.params])
         frames, mask = homography_log_frames(
             lum, ev.homography_path(shifts, size, size, steps), cfg.log_eps, device=device)
-        times = wp.array(ev._times(cfg), dtype=wp.float64, device=device)
+        times = wp.array(np.array(given.params[0]["times"]), dtype=wp.float64, device=device)
         c = np.array([p["threshold"] for p in given.params], np.float32)
         seeds = np.array([p["seed"] for p in given.params])
 
