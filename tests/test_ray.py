@@ -121,3 +121,35 @@ def test_ray_resumes_a_local_run(local_ray, reference, tmp_path):
     assert file_contents(out) == file_contents(reference)
     assert sorted_rows(out) == sorted_rows(reference)
     assert re.search(r"already finished\s+(\d+)", r.output).group(1) == "4"  # demo:2's pairs, from the local run
+
+
+def test_worker_count_fits_a_local_ray(tmp_path, caplog):
+    """More workers than a Ray started for this run can host would wait forever: capped there,
+    with a warning; a joined cluster (which may autoscale) keeps the request. No Ray needed."""
+    from anymatch_warp.pipeline.ray_executor import RayExecutor
+
+    class FakeRay:
+        def __init__(self, resources):
+            self.resources = resources
+
+        def cluster_resources(self):
+            return self.resources
+
+    def plan(fixed, resources, device, **config):
+        import dataclasses
+
+        renderer = Renderer("demo:1", tmp_path / "out", RenderConfig(executor="ray", **config))
+        renderer.config = dataclasses.replace(renderer.config, device=device)  # the driver needs no GPU for this
+        executor = RayExecutor(renderer)
+        executor.fixed_cluster = fixed
+        return executor._plan(FakeRay(resources), n_chunks=100)
+
+    n, options, device = plan(True, {"CPU": 2.0}, ray_workers=4, device="cpu")
+    assert n == 2 and device == "cpu" and "room for 2 workers" in caplog.text
+    assert plan(False, {"CPU": 2.0}, ray_workers=4, device="cpu")[0] == 4
+    n, options, device = plan(True, {"CPU": 16.0, "GPU": 1.0}, ray_workers=4, ray_gpus_per_worker=0.5, device="auto")
+    assert n == 2 and options["num_gpus"] == 0.5 and device == "cuda:0"
+    assert plan(True, {"CPU": 16.0, "GPU": 1.0}, ray_gpus_per_worker=0.25, device="auto")[0] == 4  # 0 = as many as fit
+    assert plan(True, {"CPU": 16.0}, device="cpu")[0] == 16
+    with pytest.raises(ConfigError, match="no GPU"):
+        plan(True, {"CPU": 4.0}, device="cuda:0")

@@ -32,6 +32,7 @@ The package (and INPUT, OUT, the weights) must be reachable at the same paths on
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 from collections import deque
 from pathlib import Path
@@ -131,6 +132,7 @@ class RayExecutor:
         self.pids: list[int] = []
         self.in_flight: list[int] = []
         self.redone = 0
+        self.fixed_cluster = False  # whether Ray was started here, on this machine alone
 
     def _plan(self, ray, n_chunks: int) -> tuple[int, dict, str]:
         """(number of workers, actor options, the device the workers use)."""
@@ -140,10 +142,15 @@ class RayExecutor:
         if cfg.device.startswith("cuda") and gpus == 0:
             raise ConfigError(f"device {cfg.device}: the Ray cluster has no GPU")
         use_gpu = gpus > 0
-        if cfg.ray_workers:
-            n = cfg.ray_workers
-        else:
-            n = int(gpus // cfg.ray_gpus_per_worker) if use_gpu else int(resources.get("CPU", 1))
+        capacity = max(1, int(gpus // cfg.ray_gpus_per_worker) if use_gpu else int(resources.get("CPU", 1)))
+        n = cfg.ray_workers or capacity
+        if self.fixed_cluster and n > capacity:
+            # a Ray started for this run has only this machine: the surplus actors would wait
+            # forever (a joined cluster may autoscale, so there the request stands)
+            unit = f"{cfg.ray_gpus_per_worker:g} GPU" if use_gpu else "1 CPU"
+            logging.getLogger("anymatch_warp").warning(
+                "ray_workers %d: the local Ray has room for %d workers (%s each); using %d", n, capacity, unit, capacity)
+            n = capacity
         n = max(1, min(n, n_chunks))
         options = {"num_cpus": 1, "num_gpus": cfg.ray_gpus_per_worker if use_gpu else 0, "max_restarts": -1,
                    "max_task_retries": 0}  # the driver retries chunks itself, to count and bound them
@@ -157,6 +164,7 @@ class RayExecutor:
         if not job.todo:
             return
         started_here = not ray.is_initialized()
+        self.fixed_cluster = started_here and not cfg.ray_address
         if started_here:
             ray.init(address=cfg.ray_address, include_dashboard=False, log_to_driver=r.verbose,
                      logging_level="WARNING", configure_logging=True)

@@ -566,9 +566,6 @@ class Renderer:
         self.failures: list[tuple[str, str, str]] = []
         self._fail_lock = threading.Lock()
         self.device = device_name(config.device)
-        from anymatch_warp.kernels import load_kernels
-
-        load_kernels(self.device)  # before any thread pool launches
 
     def _fail(self, source: str, stage: str, exc: BaseException) -> None:
         if isinstance(exc, AnymatchError):
@@ -657,6 +654,9 @@ class Renderer:
         """Render ``todo`` with this process's thread pool (the per-image pipeline of the module
         docstring); pairs are written as they finish, failures logged."""
         cfg = self.config
+        from anymatch_warp.kernels import load_kernels
+
+        load_kernels(self.device)  # on this thread, before the pool's threads launch kernels
         with ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="anymatch") as pool:
             pending: list[Future] = []
             try:
