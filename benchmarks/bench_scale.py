@@ -90,6 +90,8 @@ def main() -> None:
     parser.add_argument("--matcher", default="sift")
     parser.add_argument("--matcher-weights", default=None)
     parser.add_argument("--no-local", action="store_true", help="skip the local-executor baseline")
+    parser.add_argument("--fresh-ray", action="store_true",
+                        help="start Ray anew for each worker count (default: one Ray for all, as a long-lived cluster runs job after job)")
     args = parser.parse_args()
 
     import ray
@@ -111,10 +113,16 @@ def main() -> None:
         if not args.no_local:
             wall, result, extra = run_once(spec, tmp / "local", base, 1 if args.gpu else None)
             rows.append(("local", 1, wall, result, extra))
-        ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False,
-                 **({} if args.gpu else {"num_cpus": max(args.workers_list)}))
+        def start_ray():
+            ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False,
+                     **({} if args.gpu else {"num_cpus": max(args.workers_list)}))
+
+        start_ray()
         gpus = int(ray.cluster_resources().get("GPU", 0)) if args.gpu else 0
-        for n in args.workers_list:
+        for k, n in enumerate(args.workers_list):
+            if args.fresh_ray and k > 0:  # each configuration in a Ray of its own
+                ray.shutdown()
+                start_ray()
             # more workers than GPUs share them: each actor reserves its fraction of a GPU
             share = min(1.0, gpus / n) if gpus else 1.0
             cfg = dataclasses.replace(base, executor="ray", ray_workers=n, ray_gpus_per_worker=share,

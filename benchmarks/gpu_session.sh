@@ -37,6 +37,10 @@ if [ "$what" = scale ]; then
     mkdir -p /tmp/site && xz -dc .device/ray/ray-site.tar.xz | tar -x -C /tmp/site
     python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2
   fi
+  # one Ray for all worker counts (as a long-lived cluster runs job after job), then a fresh Ray each
   timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
     --threads 4 --workers-list 1 2 4 2>&1 | tee "$out/scale.txt" | tail -16
+  timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
+    --threads 4 --workers-list 1 2 4 --no-local --fresh-ray 2>&1 | tee "$out/scale_fresh.txt" | tail -8
+  grep -h -A24 SIGSEGV /tmp/ray/session_*/logs/worker-*.err 2>/dev/null | grep -A16 "^Stack" | head -40 | tee "$out/crashes.txt"
 fi
