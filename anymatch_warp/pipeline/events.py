@@ -488,9 +488,10 @@ def simulate_batch(
         events, counts = event_kernels.simulate_events(*args, mask=mask, device=dev, with_counts=True, **model)
     else:
         events, counts = None, event_kernels.count_events(*args, mask=mask, device=dev, **model)
+    config_record = asdict(config)  # once per batch: asdict is slow, and its values are immutable
     params = [
         {
-            "config": asdict(config),
+            "config": dict(config_record),
             "threshold": th.c,
             "c_pos": th.c_pos,  # a float, or an (H, W) array with per-pixel variation
             "c_neg": th.c_neg,
