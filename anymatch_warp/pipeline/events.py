@@ -389,7 +389,8 @@ class EventBatch:
     width: int
 
     def samples(self) -> list[EventSample]:
-        """Host copies, one ``EventSample`` per image."""
+        """Host copies, one ``EventSample`` per image (with empty streams when the batch was
+        simulated with ``stream=False``)."""
         last, net, mask = self.counts.last.numpy(), self.counts.net.numpy(), self.mask.numpy()
         out = []
         for b, params in enumerate(self.params):
