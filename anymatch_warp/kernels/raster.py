@@ -57,6 +57,18 @@ def float_bits(x: wp.float32) -> wp.uint32:
 
 
 @wp.func
+def grid_triangle_rows(i: int, k: int) -> wp.vec3i:
+    """Rows of corners a, b, c of triangle k of cell (i, j), in the module's order."""
+    return wp.vec3i(i, i + k, i + 1)
+
+
+@wp.func
+def grid_triangle_cols(j: int, k: int) -> wp.vec3i:
+    """Columns of corners a, b, c of triangle k of cell (i, j), in the module's order."""
+    return wp.vec3i(j + k, j + 1, j)
+
+
+@wp.func
 def edge_function(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, px: wp.int64, py: wp.int64) -> wp.int64:
     """Twice the signed area of (a, b, p): > 0 when p is on the left of a→b (y down, x right)."""
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
@@ -246,9 +258,11 @@ def load_grid_triangle(
         t = TriangleSetup()
         t.valid = 0
         return t
-    a = screen[view, i, j + k]
-    b = screen[view, i + k, j + 1]
-    c = screen[view, i + 1, j]
+    rows = grid_triangle_rows(i, k)
+    cols = grid_triangle_cols(j, k)
+    a = screen[view, rows[0], cols[0]]
+    b = screen[view, rows[1], cols[1]]
+    c = screen[view, rows[2], cols[2]]
     return setup_grid_triangle(a, b, c, cell_keep, near, screen.shape[2], height1, width1, view, i, j, k)
 
 
@@ -363,7 +377,8 @@ def rasterize_grid_kernel(
     p11 = screen[view, i + 1, j + 1]
     width = screen.shape[2]
     for k in range(2):
-        # corners in the module's order: k = 0: (i, j), (i, j+1), (i+1, j); k = 1: (i, j+1), (i+1, j+1), (i+1, j)
+        # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
+        # k = 1: p01, p11, p10
         a = p00
         b = p01
         if k == 1:
@@ -440,13 +455,14 @@ def resolve_pixels_kernel(
         return
     width = screen.shape[2]
     ijk = decode_triangle(key, width)
-    # corners (row, column) in the module's order: a = (i, j+k), b = (i+k, j+1), c = (i+1, j)
-    ra = ijk[0]
-    ca = ijk[1] + ijk[2]
-    rb = ijk[0] + ijk[2]
-    cb = ijk[1] + 1
-    rc = ijk[0] + 1
-    cc = ijk[1]
+    rows = grid_triangle_rows(ijk[0], ijk[2])
+    cols = grid_triangle_cols(ijk[1], ijk[2])
+    ra = rows[0]
+    ca = cols[0]
+    rb = rows[1]
+    cb = cols[1]
+    rc = rows[2]
+    cc = cols[2]
     a = screen[view, ra, ca]
     b = screen[view, rb, cb]
     c = screen[view, rc, cc]
@@ -503,9 +519,11 @@ def resolve_source_visibility_kernel(
     if key == _EMPTY:
         return
     ijk = decode_triangle(key, width)
-    a = screen[view, ijk[0], ijk[1] + ijk[2]]
-    b = screen[view, ijk[0] + ijk[2], ijk[1] + 1]
-    c = screen[view, ijk[0] + 1, ijk[1]]
+    rows = grid_triangle_rows(ijk[0], ijk[2])
+    cols = grid_triangle_cols(ijk[1], ijk[2])
+    a = screen[view, rows[0], cols[0]]
+    b = screen[view, rows[1], cols[1]]
+    c = screen[view, rows[2], cols[2]]
     # depth of the winning surface at the vertex's exact position, against the vertex's own depth
     w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
     z_surface = 1.0 / (w[0] + w[1] + w[2])
