@@ -499,6 +499,20 @@ def _nonneg(name: str, value: float) -> float:
     return v
 
 
+def _with_batch_axis(arr: wp.array, name: str, dims: tuple, sizes: dict) -> tuple[wp.array, bool]:
+    """``arr`` shaped ``dims`` (one image) or ``("B", *dims)`` (a batch), with a leading B axis
+    (a B = 1 view for one image), and whether it was a batch; binds the names in ``sizes``."""
+    spec = ", ".join(str(d) for d in dims)
+    if arr.ndim == len(dims) + 1:
+        check_shape(name, arr, ("B", *dims), sizes)
+        return arr, True
+    if arr.ndim != len(dims):
+        raise ShapeError(name, f"shape ({spec}) or (B, {spec})", tuple(arr.shape))
+    check_shape(name, arr, dims, sizes)
+    sizes.setdefault("B", 1)
+    return arr.reshape((1, *arr.shape)), False
+
+
 def _per_image(x: Any, name: str, dtype: Any, sizes: dict, batched: bool, device: wp.context.Device) -> wp.array:
     """An (H, W) argument of one image or (B, H, W) of a batch, as a (B, H, W) array."""
     arr = to_warp(x, name, dtype, device)
@@ -537,21 +551,15 @@ def _seeds(seed: Any, sizes: dict, batched: bool, device: wp.context.Device) -> 
 
 def _prepare(log_frames, times, c_pos, c_neg, mask, refractory, sigma_c, leak_rate, shot_rate, seed, device) -> _Prepared:
     dev = same_device({"log_frames": log_frames, "times": times}, device)
-    frames = to_warp(log_frames, "log_frames", wp.float32, dev)
     sizes: dict[str, int] = {}
-    batched = frames.ndim == 4
-    if frames.ndim not in (3, 4):
-        raise ShapeError("log_frames", "shape (T, H, W) or (B, T, H, W)", tuple(frames.shape))
-    check_shape("log_frames", frames, ("B", "T", "H", "W") if batched else ("T", "H", "W"), sizes)
-    sizes.setdefault("B", 1)
+    frames = to_warp(log_frames, "log_frames", wp.float32, dev)
+    frames, batched = _with_batch_axis(frames, "log_frames", ("T", "H", "W"), sizes)
     if min(sizes.values()) < 1:
         raise ShapeError("log_frames", "every dimension ≥ 1", tuple(frames.shape))
     if sizes["H"] * sizes["W"] > MAX_PIXELS:
         raise ShapeError("log_frames", f"at most {MAX_PIXELS} pixels per frame", tuple(frames.shape))
     if sizes["B"] * sizes["H"] * sizes["W"] > np.iinfo(np.int32).max:
         raise ShapeError("log_frames", "at most 2**31 − 1 pixels over the batch", tuple(frames.shape))
-    if not batched:
-        frames = frames.reshape((1, *frames.shape))
     # times are checked on the host: a host array is checked before its copy, a device one read back
     t_host = to_numpy(times).astype(np.float64, copy=False)
     if t_host.shape != (sizes["T"],):
@@ -746,11 +754,9 @@ def polarity_frames(last: Any, *, device: Any = "auto", out: wp.array | None = N
     """
     dev = same_device({"last": last}, device)
     arr = to_warp(last, "last", wp.int8, dev)
-    if arr.ndim not in (2, 3):
-        raise ShapeError("last", "shape (H, W) or (B, H, W)", tuple(arr.shape))
+    batch, _ = _with_batch_axis(arr, "last", ("H", "W"), {})
     image = output(out, "out", tuple(arr.shape), wp.vec3ub, dev)
-    shape3 = (1, *arr.shape) if arr.ndim == 2 else tuple(arr.shape)
-    wp.launch(polarity_rgb, dim=shape3, inputs=[arr.reshape(shape3)], outputs=[image.reshape(shape3)], device=dev)
+    wp.launch(polarity_rgb, dim=batch.shape, inputs=[batch], outputs=[image.reshape(batch.shape)], device=dev)
     return image
 
 
@@ -783,9 +789,8 @@ def homography_log_frames(
     """
     dev = same_device({"luminance": luminance}, device)
     lum = to_warp(luminance, "luminance", wp.float32, dev)
-    batched = lum.ndim == 3
     sizes: dict[str, int] = {}
-    check_shape("luminance", lum, ("B", "H", "W") if batched else ("H", "W"), sizes)
+    lum_batch, batched = _with_batch_axis(lum, "luminance", ("H", "W"), sizes)
     if sizes["H"] < 2 or sizes["W"] < 2:
         raise ShapeError("luminance", "H ≥ 2 and W ≥ 2", tuple(lum.shape))
     H = np.asarray(to_numpy(H_0tok), np.float64)
@@ -801,16 +806,14 @@ def homography_log_frames(
     eps = float(log_eps)
     if not (np.isfinite(eps) and eps > 0):
         raise InvalidValueError("log_eps", f"must be finite and > 0, got {log_eps!r}")
-    T = H.shape[-3]
-    b = sizes.get("B", 1)
+    b, T = sizes["B"], H.shape[-3]
     frames = output(out_frames, "out_frames", (b, T, sizes["H"], sizes["W"]) if batched else (T, sizes["H"], sizes["W"]), wp.float32, dev)
     mask = output(out_mask, "out_mask", tuple(lum.shape), wp.bool, dev)
-    shape = (b, sizes["H"], sizes["W"])
     wp.launch(
         homography_log_frames_kernel,
-        dim=shape,
-        inputs=[lum.reshape(shape), wp.array(inverse.reshape(b, T, 3, 3), dtype=wp.mat33d, device=dev), eps],
-        outputs=[frames.reshape((b, T, *shape[1:])), mask.reshape(shape)],
+        dim=lum_batch.shape,
+        inputs=[lum_batch, wp.array(inverse.reshape(b, T, 3, 3), dtype=wp.mat33d, device=dev), eps],
+        outputs=[frames.reshape((b, T, sizes["H"], sizes["W"])), mask.reshape(lum_batch.shape)],
         device=dev,
     )
     return frames, mask
