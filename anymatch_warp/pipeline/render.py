@@ -32,8 +32,10 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.metadata
+import importlib.util
 import platform
 import re
+import sys
 import threading
 import time
 import traceback
@@ -407,9 +409,6 @@ _VERSIONED = {"anymatch-warp": "anymatch_warp", "warp-lang": "warp", "numpy": "n
 
 def package_versions() -> dict[str, str | None]:
     """Versions of this package and the libraries that shape its output (None: not installed)."""
-    import importlib.util
-    import sys
-
     out = {"python": platform.python_version()}
     for dist, module in _VERSIONED.items():
         try:

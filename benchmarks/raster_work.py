@@ -1,0 +1,78 @@
+"""How much coverage work a rasterize_grid batch holds (counted on the CPU, no GPU needed): the
+view-1 coverage, the per-thread path's box pixels, and the queued triangles' box and row-span
+pixels, for the views ``bench_geometry.py`` times.
+
+    PYTHONPATH=benchmarks python benchmarks/raster_work.py --size 512 --views 64
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import warp as wp
+
+from anymatch_warp.kernels import raster
+from bench_geometry import WarpStage, make_inputs
+
+
+def triangle_boxes(screen: np.ndarray, cells: np.ndarray, size1: int, near: float = 1e-3):
+    """Per triangle (both k of every cell): float corners and the clipped pixel box of the valid ones."""
+    out = []
+    for k in (0, 1):
+        rows_a, cols_a = slice(0, -1), slice(k, screen.shape[2] - 1 + k)
+        rows_b, cols_b = slice(k, screen.shape[1] - 1 + k), slice(1, None)
+        a, b, c = screen[:, rows_a, cols_a], screen[:, rows_b, cols_b], screen[:, 1:, :-1]
+        xs, ys, zs = (np.stack([a[..., d], b[..., d], c[..., d]]).astype(np.float64) for d in range(3))
+        ok = (cells > 0) & (zs.min(0) >= near) & (np.abs(xs).max(0) < raster.GUARD_PX) & (np.abs(ys).max(0) < raster.GUARD_PX)
+        x0, x1 = np.maximum(0, np.ceil(xs.min(0))), np.minimum(size1 - 1, np.floor(xs.max(0)))
+        y0, y1 = np.maximum(0, np.ceil(ys.min(0))), np.minimum(size1 - 1, np.floor(ys.max(0)))
+        ok &= (x1 >= x0) & (y1 >= y0)
+        out.append((xs, ys, x0, x1, y0, y1, ok))
+    return out
+
+
+def row_span_pixels(xs, ys, x0, x1, y0, y1) -> int:
+    """Pixels in the rows' spans of one triangle (the float triangle's span ±1 px, as the kernel)."""
+    total = 0
+    edges = [(0, 1), (1, 2), (2, 0)]
+    for py in range(int(y0), int(y1) + 1):
+        hits = [xs[p] + (py - ys[p]) / (ys[q] - ys[p]) * (xs[q] - xs[p])
+                for p, q in edges if ys[p] != ys[q] and (ys[p] - py) * (ys[q] - py) <= 0]
+        if hits:
+            total += max(0, min(int(x1), int(np.floor(max(hits) + 1))) - max(int(x0), int(np.ceil(min(hits) - 1))) + 1)
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--views", type=int, default=64)
+    ap.add_argument("--large-pixels", type=int, default=64)
+    args = ap.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    s, b = args.size, args.views
+    stage = WarpStage("cpu", *make_inputs(s, b))
+    stage.run()
+    hits = wp.zeros(stage.keys.shape, dtype=wp.int32, device="cpu")
+    raster.rasterize_grid(stage.screen, stage.cells, size1=(s, s), device="cpu", out=stage.keys, out_hits=hits)
+    h = hits.numpy().reshape(b, -1)
+    print(f"{b} views at {s}²: covered fraction of view 1 median {np.median((h > 0).mean(1)):.2f}; "
+          f"hits per view-1 pixel median {np.median(h.sum(1) / h.shape[1]):.2f}; {h.sum() / 1e6:.1f} M hits")
+    small = small_tests = large = large_box = large_spans = 0
+    for xs, ys, x0, x1, y0, y1, ok in triangle_boxes(stage.screen.numpy(), stage.cells.numpy(), s):
+        box = np.where(ok, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
+        is_large = box > args.large_pixels
+        small += int((ok & ~is_large).sum())
+        small_tests += int(box[~is_large].sum())
+        large += int(is_large.sum())
+        large_box += int(box[is_large].sum())
+        for idx in zip(*np.nonzero(is_large)):
+            large_spans += row_span_pixels(xs[(slice(None), *idx)], ys[(slice(None), *idx)], x0[idx], x1[idx], y0[idx], y1[idx])
+    print(f"per-thread path: {small / 1e6:.1f} M triangles, {small_tests / 1e6:.1f} M box pixels")
+    print(f"queued (box > {args.large_pixels} px): {large:,} triangles, {large_box / 1e6:.1f} M box pixels, "
+          f"{large_spans / 1e6:.1f} M in their rows' spans")
+
+
+if __name__ == "__main__":
+    main()
