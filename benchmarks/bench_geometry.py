@@ -57,7 +57,7 @@ class WarpStage:
         self.screen = wp.empty((b, s, s), dtype=wp.vec3, device=d)
         self.cells = wp.empty((b, s - 1, s - 1), dtype=wp.uint8, device=d)
         self.keys = wp.empty((b, s, s), dtype=wp.uint64, device=d)
-        self.queue = raster.make_large_triangle_queue(0 if d.is_cpu else raster.DEFAULT_QUEUE_CAPACITY, device=d)
+        self.workspace = raster.make_raster_workspace((b, s, s), device=d)
         self.pixels = raster.ResolvedPixels(
             valid=wp.empty((b, s, s), dtype=wp.uint8, device=d),
             depth=wp.empty((b, s, s), dtype=wp.float32, device=d),
@@ -72,7 +72,7 @@ class WarpStage:
         geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)
         geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)
         geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)
-        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], queue=self.queue, device=d, out=self.keys)
+        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)
         raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
         raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
 
@@ -83,7 +83,7 @@ class WarpStage:
             ("perturb_depth", lambda: geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)),
             ("project_grid_vertices", lambda: geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)),
             ("cull_depth_edges", lambda: geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)),
-            ("rasterize_grid", lambda: raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], queue=self.queue, device=d, out=self.keys)),
+            ("rasterize_grid", lambda: raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)),
             ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)),
             ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),
         ]
@@ -203,7 +203,9 @@ def main():
                     check = f"keys {'bit-identical' if same_keys else 'DIFFER'} to cpu, max |Δcorr| {err:.1e}"
                 mem = ""
                 if cuda:
-                    n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source))
+                    ws = stage.workspace
+                    n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
+                                                       ws.cell_pixels, ws.cell_ends, ws.cell_items, ws.large))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
                 if args.per_kernel:

@@ -28,7 +28,7 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee -a "$geo" | tail -33
   timeout 45 $g --devices cuda:0 --batches 64 --sizes 256 1024 --repeat 20 2>&1 | tee -a "$geo" | tail -5
   timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 2>&1 | tee -a "$geo" | tail -5
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_raster.py 2>&1 | tee "$out/probe.txt" | tail -24
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py 2>&1 | tee "$out/probe.txt" | tail -24
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
 fi

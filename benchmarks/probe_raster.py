@@ -1,12 +1,20 @@
-"""Where rasterize_grid's time goes at 512², B = 64 (a CUDA diagnostic, not a benchmark table):
-each CUDA activity of one call (memsets, the per-cell launch, the large-triangle launch) from
-Warp's activity timing, the queue's use against ``large_pixels`` and its capacity, and the
-spread of the cost over the views (each view rasterised alone).
+"""Where rasterize_grid's time goes at 512² (a CUDA diagnostic, not a benchmark table): each CUDA
+activity of one call (fills, the counting launch, the scan, the balanced launch, the large-
+triangle launch) from Warp's activity timing; the whole call against its schedule (pixels per
+chunk, threads, the large-triangle threshold); and floors of the same launch shape: a kernel that
+only reads each cell's corners, and a device-wide fill of the keys.
 
-    PYTHONPATH=benchmarks python benchmarks/probe_raster.py
+    PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64] [--baseline MODULE]
+
+``--baseline`` names a module with an older ``rasterize_grid(..., queue=...)`` and
+``make_large_triangle_queue`` (e.g. a copy of a previous raster.py), timed on the same inputs and
+checked for identical keys, for an A/B on one card.
 """
 
 from __future__ import annotations
+
+import argparse
+import importlib
 
 import numpy as np
 import warp as wp
@@ -15,36 +23,60 @@ from anymatch_warp.kernels import raster
 from bench_geometry import WarpStage, make_inputs, time_it
 
 
+@wp.kernel
+def read_corners_kernel(screen: wp.array3d(dtype=wp.vec3), cell_keep: wp.array3d(dtype=wp.uint8), out: wp.array3d(dtype=wp.float32)):
+    view, i, j = wp.tid()
+    if cell_keep[view, i, j] == wp.uint8(0):
+        return
+    s = screen[view, i, j] + screen[view, i, j + 1] + screen[view, i + 1, j] + screen[view, i + 1, j + 1]
+    out[view, i, j] = s[0] + s[1] + s[2]
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--views", type=int, nargs="+", default=[64])
+    ap.add_argument("--baseline", default=None)
+    ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
+    args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
-    size, b = 512, 64
-    stage = WarpStage("cuda:0", *make_inputs(size, b))
-    stage.run()
-    d = stage.device
-    print(f"queued large triangles: {int(stage.queue.count.numpy()[0])} (capacity {stage.queue.entries.shape[0]})")
-    for _ in range(3):  # the last of three calls, after warm-up
-        with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
-            raster.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=stage.queue, device=d, out=stage.keys)
-    for r in timer.timing_results:
-        print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
-    for capacity in (1 << 16, 1 << 20):
-        queue = raster.make_large_triangle_queue(capacity, device=d)
-        for large in (16, 32, 64, 128, 256, 1024):
-            ms = time_it(lambda: raster.rasterize_grid(stage.screen, stage.cells, size1=(size, size), large_pixels=large,
-                                                       queue=queue, device=d, out=stage.keys), "cuda:0", 2, 10)
-            print(f"capacity {capacity:>8} large_pixels {large:>6}: {ms:7.2f} ms  queued {int(queue.count.numpy()[0])}")
-    # per view: each view alone
-    costs = []
-    for v in range(b):
-        sub = WarpStage("cuda:0", *[a if i < 2 else a[v:v + 1] for i, a in enumerate(make_inputs(size, b))])
-        sub.run()
-        ms = time_it(lambda: raster.rasterize_grid(sub.screen, sub.cells, size1=(size, size), queue=sub.queue,
-                                                   device=d, out=sub.keys), "cuda:0", 1, 5)
-        costs.append(ms)
-    costs = np.array(costs)
-    order = np.argsort(costs)[::-1]
-    print("per-view rasterize ms: sum %.2f, median %.3f, max %.3f (views %s)" % (
-        costs.sum(), np.median(costs), costs.max(), order[:5].tolist()))
+    size = args.size
+    for b in args.views:
+        stage = WarpStage(args.device, *make_inputs(size, b))
+        stage.run()
+        d, ws = stage.device, stage.workspace
+        call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
+        reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
+        print(f"B={b}: box pixels in the balanced pass {int(ws.cell_ends.numpy()[-1]):,}, queued large triangles "
+              f"{int(ws.large_count.numpy()[0]):,} (capacity {ws.large.shape[0]:,})")
+        for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
+            with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
+                raster.rasterize_grid(stage.screen, stage.cells, **call)
+        for r in timer.timing_results if not d.is_cpu else []:
+            print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
+        floor = wp.zeros(tuple(stage.cells.shape), dtype=wp.float32, device=d)
+        rows = [
+            ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
+            ("floor: fill the keys", lambda: stage.keys.fill_(raster.EMPTY_KEY)),
+            ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
+        ]
+        if args.baseline:
+            old = importlib.import_module(args.baseline)
+            queue = old.make_large_triangle_queue(old.DEFAULT_QUEUE_CAPACITY, device=d)
+            old_keys = wp.empty_like(stage.keys)
+            old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)
+            print(f"  baseline keys identical: {np.array_equal(old_keys.numpy(), reference)}")
+            rows.append((f"baseline {args.baseline}", lambda: old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)))
+        for name, fn in rows:
+            print(f"  {name:<44} {time_it(fn, args.device, 3, 20):8.3f} ms")
+        print(f"  {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
+        for large in (16, 64, 256)[: 1 if d.is_cpu else 3]:
+            for chunk in (4, 8, 16, 32, 64):
+                for threads in (1 << 16, 1 << 18, 1 << 20):
+                    fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads, **call)  # noqa: E731
+                    ms = time_it(fn, args.device, 2, 10)
+                    same = np.array_equal(stage.keys.numpy(), reference)
+                    print(f"  {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
 
 
 if __name__ == "__main__":

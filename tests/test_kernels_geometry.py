@@ -133,15 +133,15 @@ def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
     hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    queue = raster.make_large_triangle_queue(1 << 10 if queued else 0, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=8, queue=queue, device=device, out_hits=hits).numpy()
+    ws = raster.make_raster_workspace(screen.shape, large_capacity=1 << 10 if queued else 0, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=8, workspace=ws, device=device, out_hits=hits).numpy()
     s_np = screen.numpy()
     widths = np.ptp(s_np[..., 0], axis=2)  # the view-1 span of each grid row: ~6 px per cell
     assert np.median(widths) > 5 * (w - 1)
     winner, zbuf, ref_hits = ref.rasterize(s_np, cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
-    assert int(queue.count.numpy()[0]) > 0 if queued else True
+    assert int(ws.large_count.numpy()[0]) > 0 if queued else True
     assert (ref_hits > 0).mean() > 0.3
 
 
@@ -209,6 +209,34 @@ def test_cpu_and_cuda_results_are_bit_identical():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("chunk, threads", [(1, 1), (3, 5), (16, 64), (7, 1 << 12)])
+def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, threads):
+    """Chunks that start and end inside a triangle, inside a cell or past the list's end, and
+    threads striding over several chunks (or idle), give the keys and hits of one thread walking
+    the whole list, on a scene with 1 to ~100-pixel triangles and no queue."""
+    h, w, size1 = 20, 22, (48, 52)
+    depth = smooth_depth(rng, 3, h, w, 1.0, 1.4)
+    K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
+    K1 = random_intrinsics(rng, 3, *size1, f=(1.0, 4.0), c=(0.45, 0.55))
+    T = random_poses(rng, 3, angle=0.3, trans=0.1)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    ws = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
+    runs = []
+    for schedule in ((1 << 40, 1), (chunk, threads)):
+        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=1 << 20, workspace=ws, pixel_chunk=schedule[0],
+                                     pixel_threads=schedule[1], device=device, out_hits=hits)
+        runs.append((keys.numpy(), hits.numpy()))
+    np.testing.assert_array_equal(runs[1][0], runs[0][0])
+    np.testing.assert_array_equal(runs[1][1], runs[0][1])
+    per_cell = ws.cell_pixels.numpy()
+    assert per_cell.max() > 20 and (per_cell == 0).mean() > 0.05  # uneven cells, some empty
+    assert int(ws.cell_ends.numpy()[-1]) > 10 * chunk
+    winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(runs[1][1], ref_hits)
+
+
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
 def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
     """Queued triangles (drawn by many threads) and overflow (drawn by their own thread) give the
@@ -223,13 +251,14 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     screen = geometry.project_grid_vertices(depth, K.astype(np.float32), T.astype(np.float32), K.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
     plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    plain = raster.rasterize_grid(screen, cells, size1=(h, w), queue=raster.make_large_triangle_queue(0, device=device), device=device, out_hits=plain_hits)
-    queue = raster.make_large_triangle_queue(capacity, device=device)
+    no_queue = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
+    plain = raster.rasterize_grid(screen, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
+    ws = raster.make_raster_workspace(screen.shape, large_capacity=capacity, device=device)
     split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    split = raster.rasterize_grid(screen, cells, size1=(h, w), large_pixels=large_pixels, queue=queue, device=device, out_hits=split_hits)
+    split = raster.rasterize_grid(screen, cells, size1=(h, w), large_pixels=large_pixels, workspace=ws, device=device, out_hits=split_hits)
     np.testing.assert_array_equal(split.numpy(), plain.numpy())
     np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())
-    queued = int(queue.count.numpy()[0])
+    queued = int(ws.large_count.numpy()[0])
     assert queued > 0 if large_pixels < 256 else True
     if large_pixels == 4:
         assert queued > capacity  # some triangles overflowed the queue and were drawn by their own thread

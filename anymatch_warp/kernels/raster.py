@@ -15,7 +15,13 @@ Depth, barycentrics and every interpolated value use the unsnapped float coordin
 ground truth stays exact: the surface point a pixel reports projects onto that pixel's centre.
 
 The nearest surface wins by a 64-bit ``atomic_min`` on ``(float bits of z ≪ 32) | tri``: positive
-floats order like their bits, and the triangle id breaks ties, so the result is deterministic.
+floats order like their bits, and the triangle id breaks ties, so the result is deterministic
+whoever draws which pixel. That leaves the schedule free. Most cells of a view land outside view 1
+or are culled, and the triangles that remain differ in size, so one thread per cell would leave most
+lanes of a warp idle. Instead, one thread per cell counts its triangles' box pixels, a prefix sum
+lays every box pixel of the batch out as one list, and a balanced launch tests that list in equal
+chunks per thread. Triangles magnified beyond ``large_pixels`` are queued for a launch that gives
+each one many threads, and those threads test only the rows' spans.
 """
 
 from __future__ import annotations
@@ -35,15 +41,16 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
 SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
-RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel
+RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel (CUDA)
 NARROW_COLUMNS = 4  # a box whose last and first columns differ by at least this has its rows narrowed
-RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue
+RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue (CUDA)
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 _TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
 _SHIFT = wp.constant(wp.uint64(32))
 _SUBPIXEL_BITS = wp.constant(wp.int64(SUBPIXEL_BITS))
 _SUBPIXEL_ROUND_UP = wp.constant(wp.int64((1 << SUBPIXEL_BITS) - 1))
+vec3l = wp.types.vector(length=3, dtype=wp.int64)
 
 
 @wp.func_native("union { float f; wp::uint32 u; } c; c.f = x; return c.u;")
@@ -267,7 +274,36 @@ def load_grid_triangle(
 
 
 @wp.func
-def cover_pixel(
+def edge_values(t: TriangleSetup, px: int, py: int) -> vec3l:
+    """The three edge functions (a→b, b→c, c→a) at pixel centre (px, py), oriented so that the
+    triangle's inside is > 0."""
+    sx = wp.int64(px) << _SUBPIXEL_BITS
+    sy = wp.int64(py) << _SUBPIXEL_BITS
+    return t.sign * vec3l(
+        edge_function(t.ax, t.ay, t.bx, t.by, sx, sy),
+        edge_function(t.bx, t.by, t.cx, t.cy, sx, sy),
+        edge_function(t.cx, t.cy, t.ax, t.ay, sx, sy),
+    )
+
+
+@wp.func
+def edge_column_steps(t: TriangleSetup) -> vec3l:
+    """How ``edge_values`` changes from one pixel to the next on the right (exact integers)."""
+    return t.sign * vec3l(t.ay - t.by, t.by - t.cy, t.cy - t.ay) * wp.int64(SUBPIXEL_SCALE)
+
+
+@wp.func
+def edge_ties(t: TriangleSetup) -> wp.vec3i:
+    """Per edge, whether a sample exactly on it is inside (``edge_includes`` with w = 0)."""
+    return wp.vec3i(
+        int(edge_includes(wp.int64(0), t.sign * (t.bx - t.ax), t.sign * (t.by - t.ay), t.boundary_ab != 0)),
+        int(edge_includes(wp.int64(0), t.sign * (t.cx - t.bx), t.sign * (t.cy - t.by), t.boundary_bc != 0)),
+        int(edge_includes(wp.int64(0), t.sign * (t.ax - t.cx), t.sign * (t.ay - t.cy), t.boundary_ca != 0)),
+    )
+
+
+@wp.func
+def offer_depth(
     t: TriangleSetup,
     view: int,
     px: int,
@@ -276,26 +312,46 @@ def cover_pixel(
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    """If the triangle covers pixel centre (px, py) under the fill rule, offer its depth there."""
-    step = wp.int64(SUBPIXEL_SCALE)
-    sx = wp.int64(px) * step
-    sy = wp.int64(py) * step
-    sg = t.sign
-    if (
-        edge_includes(sg * edge_function(t.ax, t.ay, t.bx, t.by, sx, sy), sg * (t.bx - t.ax), sg * (t.by - t.ay), t.boundary_ab != 0)
-        and edge_includes(sg * edge_function(t.bx, t.by, t.cx, t.cy, sx, sy), sg * (t.cx - t.bx), sg * (t.cy - t.by), t.boundary_bc != 0)
-        and edge_includes(sg * edge_function(t.cx, t.cy, t.ax, t.ay, sx, sy), sg * (t.ax - t.cx), sg * (t.ay - t.cy), t.boundary_ca != 0)
-    ):
-        dx = float(px) - t.origin[0]
-        dy = float(py) - t.origin[1]
-        lb = (dx * t.e2[1] - dy * t.e2[0]) * t.inv_area
-        lc = (t.e1[0] * dy - t.e1[1] * dx) * t.inv_area
-        z = 1.0 / ((1.0 - lb - lc) * t.inv_z[0] + lb * t.inv_z[1] + lc * t.inv_z[2])
-        if z > 0.0 and z < 3.0e38:
-            key = (wp.uint64(float_bits(z)) << _SHIFT) | t.tri
-            wp.atomic_min(out_keys, view, py, px, key)
-            if count_hits != 0:
-                wp.atomic_add(out_hits, view, py, px, 1)
+    """Offer the triangle's depth at a covered pixel centre (px, py) to the nearest-wins key."""
+    dx = float(px) - t.origin[0]
+    dy = float(py) - t.origin[1]
+    lb = (dx * t.e2[1] - dy * t.e2[0]) * t.inv_area
+    lc = (t.e1[0] * dy - t.e1[1] * dx) * t.inv_area
+    z = 1.0 / ((1.0 - lb - lc) * t.inv_z[0] + lb * t.inv_z[1] + lc * t.inv_z[2])
+    if z > 0.0 and z < 3.0e38:
+        key = (wp.uint64(float_bits(z)) << _SHIFT) | t.tri
+        wp.atomic_min(out_keys, view, py, px, key)
+        if count_hits != 0:
+            wp.atomic_add(out_hits, view, py, px, 1)
+
+
+@wp.func
+def draw_row(
+    t: TriangleSetup,
+    view: int,
+    first: int,
+    last: int,
+    py: int,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    """Test pixels first … last of row py; the edge values step by exact integer additions."""
+    ties = edge_ties(t)
+    step = edge_column_steps(t)
+    e = edge_values(t, first, py)
+    e0 = e[0]
+    e1 = e[1]
+    e2 = e[2]
+    zero = wp.int64(0)
+    for px in range(first, last + 1):
+        if (e0 > zero or (e0 == zero and ties[0] != 0)) and (e1 > zero or (e1 == zero and ties[1] != 0)) and (
+            e2 > zero or (e2 == zero and ties[2] != 0)
+        ):
+            offer_depth(t, view, px, py, count_hits, out_keys, out_hits)
+        e0 += step[0]
+        e1 += step[1]
+        e2 += step[2]
 
 
 @wp.func
@@ -347,53 +403,163 @@ def draw_triangle_rows(
     py = first_row
     while py <= t.y1:
         cols = row_columns(t, py)
-        for px in range(cols[0], cols[1] + 1):
-            cover_pixel(t, view, px, py, count_hits, out_keys, out_hits)
+        draw_row(t, view, cols[0], cols[1], py, count_hits, out_keys, out_hits)
         py += row_step
 
 
+@wp.func
+def box_pixels(t: TriangleSetup) -> wp.int64:
+    """Pixels in the triangle's box (what the balanced pass tests for it)."""
+    return wp.int64(t.x1 - t.x0 + 1) * wp.int64(t.y1 - t.y0 + 1)
+
+
+@wp.func
+def draw_box_pixels(
+    t: TriangleSetup,
+    view: int,
+    first: wp.int64,
+    count: wp.int64,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    """Test ``count`` pixels of the triangle's box from its ``first`` (row-major within the box)."""
+    width = wp.int64(t.x1 - t.x0 + 1)
+    row = first // width
+    py = t.y0 + int(row)
+    px = t.x0 + int(first - row * width)
+    left = int(count)
+    while left > 0:
+        last = wp.min(t.x1, px + left - 1)
+        draw_row(t, view, px, last, py, count_hits, out_keys, out_hits)
+        left -= last - px + 1
+        px = t.x0
+        py += 1
+
+
+@wp.func
+def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> int:
+    """The first index c ≥ lo with ends[c] > item (ends is non-decreasing; len(ends) if none).
+    Galloping from lo, then bisecting: the next drawn cell is usually lo itself or close by."""
+    n = ends.shape[0]
+    a = lo
+    step = int(1)
+    b = lo
+    while b < n and ends[b] <= item:
+        a = b + 1
+        b = lo + step
+        step = step * 2
+    b = wp.min(b, n)
+    while a < b:
+        mid = (a + b) >> 1
+        if ends[mid] > item:
+            b = mid
+        else:
+            a = mid + 1
+    return a
+
+
 @wp.kernel
-def rasterize_grid_kernel(
+def count_cell_pixels_kernel(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    height1: int,
+    width1: int,
+    large_pixels: int,
+    out_cell_pixels: wp.array(dtype=wp.int64),
+    out_cell_items: wp.array3d(dtype=wp.uint8),
+    out_large: wp.array(dtype=wp.vec4i),
+    out_large_count: wp.array(dtype=wp.int32),
+):
+    # Pass 1 of 2, one thread per cell: how many box pixels its triangles give the balanced pass
+    # (bit k of ``out_cell_items``: triangle k is among them). A triangle whose box exceeds
+    # ``large_pixels`` goes to the large-triangle queue instead, while it has room.
+    view, i, j = wp.tid()
+    cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
+    n = wp.int64(0)
+    items = int(0)
+    if cell_keep[view, i, j] != wp.uint8(0):
+        p00 = screen[view, i, j]
+        p01 = screen[view, i, j + 1]
+        p10 = screen[view, i + 1, j]
+        p11 = screen[view, i + 1, j + 1]
+        width = screen.shape[2]
+        for k in range(2):
+            # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
+            # k = 1: p01, p11, p10
+            a = p00
+            b = p01
+            if k == 1:
+                a = p01
+                b = p11
+            t = setup_grid_triangle(a, b, p10, cell_keep, near, width, height1, width1, view, i, j, k)
+            if t.valid != 0:
+                pixels = box_pixels(t)
+                queued = False
+                if pixels > wp.int64(large_pixels) and out_large.shape[0] > 0:
+                    slot = wp.atomic_add(out_large_count, 0, 1)
+                    if slot < out_large.shape[0]:
+                        out_large[slot] = wp.vec4i(view, i, j, k)
+                        queued = True
+                if not queued:
+                    n += pixels
+                    items = items | (1 << k)
+    out_cell_pixels[cell] = n
+    out_cell_items[view, i, j] = wp.uint8(items)
+
+
+@wp.kernel
+def rasterize_box_pixels_kernel(
     screen: wp.array3d(dtype=wp.vec3),
     cell_keep: wp.array3d(dtype=wp.uint8),
     near: float,
     count_hits: int,
-    large_pixels: int,
+    chunk: wp.int64,
+    n_threads: int,
+    cell_items: wp.array3d(dtype=wp.uint8),
+    cell_ends: wp.array(dtype=wp.int64),
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
-    out_large: wp.array(dtype=wp.vec4i),
-    out_large_count: wp.array(dtype=wp.int32),
 ):
-    # One thread per cell, drawing its two triangles (the four corners are read once). A triangle
-    # whose bounding box exceeds ``large_pixels`` (magnified near the camera) is queued for
-    # rasterize_large_kernel, which spreads its pixels over many threads, unless the queue is
-    # full; the atomic min makes the result independent of who draws.
-    view, i, j = wp.tid()
-    if cell_keep[view, i, j] == wp.uint8(0):
-        return
-    p00 = screen[view, i, j]
-    p01 = screen[view, i, j + 1]
-    p10 = screen[view, i + 1, j]
-    p11 = screen[view, i + 1, j + 1]
-    width = screen.shape[2]
-    for k in range(2):
-        # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
-        # k = 1: p01, p11, p10
-        a = p00
-        b = p01
-        if k == 1:
-            a = p01
-            b = p11
-        t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-        if t.valid != 0:
-            queued = False
-            if (t.x1 - t.x0 + 1) * (t.y1 - t.y0 + 1) > large_pixels and out_large.shape[0] > 0:
-                slot = wp.atomic_add(out_large_count, 0, 1)
-                if slot < out_large.shape[0]:
-                    out_large[slot] = wp.vec4i(view, i, j, k)
-                    queued = True
-            if not queued:
-                draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
+    # Pass 2 of 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
+    # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels at a time,
+    # found by a binary search, so every thread does the same work however sparse the covered
+    # cells and however uneven their triangles (one thread per cell idled most of a warp).
+    tid = wp.tid()
+    n_cells = cell_ends.shape[0]
+    total = cell_ends[n_cells - 1]
+    per_view = cell_keep.shape[1] * cell_keep.shape[2]
+    cols = cell_keep.shape[2]
+    q = wp.int64(tid)
+    while q * chunk < total:
+        item = q * chunk
+        last = wp.min(item + chunk, total)
+        c = first_end_above(cell_ends, 0, item)
+        while item < last:
+            begin = wp.int64(0)
+            if c > 0:
+                begin = cell_ends[c - 1]
+            view = c // per_view
+            rest = c - view * per_view
+            i = rest // cols
+            j = rest - i * cols
+            mask = int(cell_items[view, i, j])
+            offset = item - begin
+            for k in range(2):
+                if item < last and ((mask >> k) & 1) != 0:
+                    t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+                    pixels = box_pixels(t)
+                    if offset < pixels:
+                        count = wp.min(pixels - offset, last - item)
+                        draw_box_pixels(t, view, offset, count, count_hits, out_keys, out_hits)
+                        item += count
+                        offset = wp.int64(0)
+                    else:
+                        offset -= pixels
+            if item < last:
+                c = first_end_above(cell_ends, c + 1, item)
+        q += wp.int64(n_threads)
 
 
 @wp.kernel
@@ -404,13 +570,16 @@ def rasterize_large_kernel(
     count_hits: int,
     large: wp.array(dtype=wp.vec4i),
     large_count: wp.array(dtype=wp.int32),
+    n_groups: int,
+    n_lanes: int,
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # ``RASTER_LANES`` threads per queued triangle, each taking every RASTER_LANES-th row of its
-    # box, narrowed to the row's span: a magnified sliver (a vertex near the near plane can make
-    # a box of the whole view) costs its rows, not its box. The launch has a fixed number of
-    # groups that stride over the queue, so its size does not follow the capacity.
+    # ``n_lanes`` threads per queued triangle, each taking every n_lanes-th row of its box,
+    # narrowed to the row's span: a magnified sliver (a vertex near the near plane can make a box
+    # of the whole view) costs its rows, not its box. The launch has a fixed number of groups
+    # (dim = (n_groups, n_lanes)) that stride over the queue, so its size does not follow the
+    # capacity; on the CPU one group of one lane walks the whole queue.
     group, lane = wp.tid()
     n_queued = wp.min(large_count[0], large.shape[0])
     slot = group
@@ -418,8 +587,8 @@ def rasterize_large_kernel(
         e = large[slot]
         t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
         if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
-            draw_triangle_rows(t, e[0], t.y0 + lane, RASTER_LANES, count_hits, out_keys, out_hits)
-        slot += RASTER_GROUPS
+            draw_triangle_rows(t, e[0], t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
+        slot += n_groups
 
 
 @wp.func
@@ -544,26 +713,46 @@ def _screen_and_mask(screen: Any, cell_keep: Any, device, sizes: dict) -> tuple[
 
 
 @dataclass
-class LargeTriangleQueue:
-    """Workspace of ``rasterize_grid``'s second pass: triangles too large for one thread.
+class RasterWorkspace:
+    """Scratch buffers of ``rasterize_grid`` for one (B, H, W) grid; a caller that rasterises in a
+    loop makes one with ``make_raster_workspace`` and passes it each time (no allocation).
 
-    entries: (capacity,) wp.vec4i (view, i, j, k); count: (1,) int32. A caller that rasterises in
-    a loop makes one with ``make_large_triangle_queue`` and passes it each time (no allocation).
+    cell_pixels, cell_ends: (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass
+    and their inclusive prefix sum; cell_items: (B, H−1, W−1) uint8, bit k = triangle k is in it.
+    large: (capacity,) wp.vec4i (view, i, j, k) of the queued large triangles; large_count: (1,) int32.
     """
 
-    entries: wp.array
-    count: wp.array
+    cell_pixels: wp.array
+    cell_ends: wp.array
+    cell_items: wp.array
+    large: wp.array
+    large_count: wp.array
 
 
-def make_large_triangle_queue(capacity: int, *, device: Any = None) -> LargeTriangleQueue:
-    """A queue for up to ``capacity`` large triangles per ``rasterize_grid`` call (0: no second pass)."""
-    if capacity < 0:
-        raise InvalidValueError("capacity", f"must be ≥ 0, got {capacity!r}")
+DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
+PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
+PIXEL_THREADS = 1 << 18  # threads of the balanced pass, striding over the chunks (CUDA)
+
+
+def make_raster_workspace(
+    shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, device: Any = None
+) -> RasterWorkspace:
+    """A workspace for grids of ``shape`` (B, H, W) (the ``screen`` of ``rasterize_grid``), queueing
+    up to ``large_capacity`` large triangles per call (0: none; they go to the balanced pass)."""
+    if large_capacity < 0:
+        raise InvalidValueError("large_capacity", f"must be ≥ 0, got {large_capacity!r}")
+    b, h, w = (int(v) for v in shape)
+    if b < 1 or h < 2 or w < 2:
+        raise ShapeError("shape", "(B, H, W) with B ≥ 1, H, W ≥ 2", shape)
     device = same_device({}, device)
-    return LargeTriangleQueue(wp.empty(int(capacity), dtype=wp.vec4i, device=device), wp.zeros(1, dtype=wp.int32, device=device))
-
-
-DEFAULT_QUEUE_CAPACITY = 1 << 20  # on CUDA (16 MiB); on the CPU (one thread runs everything) no second pass
+    n_cells = b * (h - 1) * (w - 1)
+    return RasterWorkspace(
+        cell_pixels=wp.empty(n_cells, dtype=wp.int64, device=device),
+        cell_ends=wp.empty(n_cells, dtype=wp.int64, device=device),
+        cell_items=wp.empty((b, h - 1, w - 1), dtype=wp.uint8, device=device),
+        large=wp.empty(int(large_capacity), dtype=wp.vec4i, device=device),
+        large_count=wp.zeros(1, dtype=wp.int32, device=device),
+    )
 
 
 def rasterize_grid(
@@ -573,17 +762,21 @@ def rasterize_grid(
     size1: tuple[int, int],
     near: float = 1e-3,
     large_pixels: int = 64,
-    queue: LargeTriangleQueue | None = None,
+    workspace: RasterWorkspace | None = None,
+    pixel_chunk: int | None = None,
+    pixel_threads: int | None = None,
     device: Any = None,
     out: wp.array | None = None,
     out_hits: wp.array | None = None,
 ) -> wp.array:
-    """Rasterise the grid mesh into view 1, nearest surface wins: one thread per (view, cell),
-    drawing the cell's two triangles.
+    """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    Triangles whose pixel bounding box exceeds ``large_pixels`` (surfaces magnified near the
-    camera can span the whole view) go to a second launch with ``RASTER_LANES`` threads each, so
-    one thread never walks a whole image; the result is the same bit for bit either way.
+    Three launches and a scan, with no host synchronisation: one thread per cell counts the box
+    pixels of its two triangles; a prefix sum lays all those pixels out as one list; a balanced
+    launch tests them in equal chunks per thread. Triangles whose box exceeds ``large_pixels``
+    (surfaces magnified near the camera can span the whole view) are queued instead for a launch
+    with ``RASTER_LANES`` threads each, which test only the rows' spans. The result does not
+    depend on who draws what (an atomic min), bit for bit.
 
     Args:
         screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
@@ -591,9 +784,11 @@ def rasterize_grid(
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
-        queue: the second pass's workspace (``make_large_triangle_queue``); default: one of
-            ``DEFAULT_QUEUE_CAPACITY`` on CUDA, none (capacity 0) on the CPU. Triangles beyond its
-            capacity are drawn by their own thread.
+        workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
+            Large triangles beyond its queue's capacity are drawn by the balanced pass.
+        pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
+            (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
+            chunk). They change the speed only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -617,30 +812,48 @@ def rasterize_grid(
     out = output(out, "out", (sizes["B"], h1, w1), wp.uint64, device)
     out.fill_(EMPTY_KEY)
     if out_hits is None:
-        hits = None  # a null array: the kernel never touches it when count_hits is 0
+        hits = None  # a null array: the kernels never touch it when count_hits is 0
     else:
         hits = output(out_hits, "out_hits", tuple(out.shape), wp.int32, device)
         hits.zero_()
-    if queue is None:
-        queue = make_large_triangle_queue(0 if device.is_cpu else DEFAULT_QUEUE_CAPACITY, device=device)
-    if queue.entries.device != device or queue.count.device != device:
-        raise ShapeError("queue", f"a LargeTriangleQueue on {device}", f"one on {queue.entries.device}")
-    queue.count.zero_()
+    if workspace is None:
+        workspace = make_raster_workspace(tuple(s.shape), device=device)
+    ws = workspace
+    if ws.cell_items.device != device or ws.large.device != device:
+        raise ShapeError("workspace", f"a RasterWorkspace on {device}", f"one on {ws.cell_items.device}")
+    if tuple(ws.cell_items.shape) != tuple(m.shape):
+        raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cell_items.shape))
+    ws.large_count.zero_()
     count_hits = int(out_hits is not None)
-    dims = (sizes["B"], sizes["H"] - 1, sizes["W"] - 1)
     wp.launch(
-        rasterize_grid_kernel,
-        dim=dims,
-        inputs=[s, m, float(near), count_hits, int(large_pixels)],
-        outputs=[out, hits, queue.entries, queue.count],
+        count_cell_pixels_kernel,
+        dim=tuple(m.shape),
+        inputs=[s, m, float(near), h1, w1, int(large_pixels)],
+        outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count],
         device=device,
     )
-    capacity = queue.entries.shape[0]
+    wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
+    # the CPU runs one thread through the whole list (one search); CUDA a fixed grid of chunks
+    chunk, threads = (1 << 62, 1) if device.is_cpu else (PIXEL_CHUNK, PIXEL_THREADS)
+    for name, value in (("pixel_chunk", pixel_chunk), ("pixel_threads", pixel_threads)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+            raise InvalidValueError(name, f"must be a positive integer, got {value!r}")
+    chunk = int(pixel_chunk or chunk)
+    threads = int(pixel_threads or threads)
+    wp.launch(
+        rasterize_box_pixels_kernel,
+        dim=threads,
+        inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
+        outputs=[out, hits],
+        device=device,
+    )
+    capacity = ws.large.shape[0]
     if capacity > 0:
+        groups, lanes = (1, 1) if device.is_cpu else (min(capacity, RASTER_GROUPS), RASTER_LANES)
         wp.launch(
             rasterize_large_kernel,
-            dim=(min(capacity, RASTER_GROUPS), RASTER_LANES),
-            inputs=[s, m, float(near), count_hits, queue.entries, queue.count],
+            dim=(groups, lanes),
+            inputs=[s, m, float(near), count_hits, ws.large, ws.large_count, groups, lanes],
             outputs=[out, hits],
             device=device,
         )
