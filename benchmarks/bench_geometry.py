@@ -1,4 +1,4 @@
-"""Benchmark of the whole geometric stage: perturb → unproject/transform/project → cull →
+"""Benchmark of the whole geometric stage: perturb → unproject/transform/project → cull (one launch) →
 rasterise → resolve (RGB) → source visibility, B views of one S×S image per launch batch.
 
     python benchmarks/bench_geometry.py                 # B = 1, 16, 64 at 512² on cpu (+ cuda:0)
@@ -69,20 +69,29 @@ class WarpStage:
 
     def run(self):
         d = self.device
-        geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)
-        geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)
-        geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)
+        self.prepare()
         raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)
         raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
         raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
+
+    def prepare(self):
+        """perturb → project → cull, fused (one launch)."""
+        geometry.grid_from_relative_depth(self.depth_rel, self.alpha, self.beta, self.K, self.T, self.K, device=self.device,
+                                          out=(self.depth0, self.screen, self.cells))
+
+    def prepare_unfused(self):
+        """The same as three launches (the building blocks), for comparison."""
+        d = self.device
+        geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)
+        geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)
+        geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)
 
     def steps(self):
         """The stage's launches, by name, for per-kernel timing."""
         d = self.device
         return [
-            ("perturb_depth", lambda: geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)),
-            ("project_grid_vertices", lambda: geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)),
-            ("cull_depth_edges", lambda: geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)),
+            ("grid_from_relative_depth", self.prepare),
+            ("  (3 launches, unfused)", self.prepare_unfused),
             ("rasterize_grid", lambda: raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)),
             ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)),
             ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),

@@ -92,6 +92,30 @@ def test_cull_depth_edges_matches_reference(device, rng):
     assert out[:, :, 14].sum() == 0 and out[0, 4:6, 4:6].sum() == 0
 
 
+@pytest.mark.parametrize("per_view_depth", [False, True])
+def test_grid_from_relative_depth_equals_the_three_launches(device, rng, per_view_depth):
+    """The fused launch gives perturb → project → cull's results bit for bit, holes included."""
+    b, h, w = 3, 13, 17
+    depth_rel = smooth_depth(rng, b if per_view_depth else 1, h, w, 0.5, 0.6).astype(np.float32)
+    depth_rel[:, 4:6, 5:8] = 0.0  # no value: culled cells, zero depth
+    depth_rel[:, 9:, :] *= 0.5  # a depth step: culled cells along it
+    alpha = rng.uniform(0.5, 2.0, b).astype(np.float32)
+    beta = rng.uniform(0.0, 0.3, b).astype(np.float32)
+    K0 = random_intrinsics(rng, b, h, w).astype(np.float32)
+    K1 = random_intrinsics(rng, b, h, w).astype(np.float32)
+    T = random_poses(rng, b).astype(np.float32)
+    src = depth_rel if per_view_depth else depth_rel[0]
+    depth0 = geometry.perturb_depth(src, alpha, beta, device=device)
+    want = (depth0, geometry.project_grid_vertices(depth0, K0, T, K1, device=device), geometry.cull_depth_edges(depth0, rtol=0.1, device=device))
+    got = geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1, rtol=0.1, device=device)
+    for g, e in zip(got, want):
+        np.testing.assert_array_equal(g.numpy(), e.numpy())
+    cells = got[2].numpy()
+    assert 0 < cells.mean() < 1
+    with pytest.raises(ShapeError, match="K1"):
+        geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1[:2], device=device)
+
+
 def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
     depth = smooth_depth(rng, b, h, w, 1.5, 1.65)  # gentle enough that most cells are drawn
     depth[0, 2:5, 3:7] *= 0.6  # an occluder with depth edges

@@ -133,6 +133,41 @@ def cull_depth_edges_kernel(depth: wp.array3d(dtype=float), rtol: float, out_cel
     out_cell_keep[view, i, j] = wp.uint8(0) if edge else wp.uint8(1)
 
 
+@wp.kernel
+def grid_from_relative_depth_kernel(
+    depth_rel: wp.array3d(dtype=float),
+    shared: int,
+    alpha: wp.array(dtype=float),
+    beta: wp.array(dtype=float),
+    eps: float,
+    K0: wp.array(dtype=wp.mat33),
+    T_0to1: wp.array(dtype=wp.mat44),
+    K1: wp.array(dtype=wp.mat33),
+    rtol: float,
+    out_depth: wp.array3d(dtype=float),
+    out_screen: wp.array3d(dtype=wp.vec3),
+    out_cell_keep: wp.array3d(dtype=wp.uint8),
+):
+    # perturb → project → cull fused, one thread per vertex: the depth is written once and never
+    # read back; the cell at the vertex's lower right recomputes its three other corners' depths
+    # (the relative depth, shared by all views, stays in cache), so each view moves 17 bytes a
+    # vertex instead of the three launches' 25.
+    view, y, x = wp.tid()
+    src = view * (1 - shared)
+    a = alpha[view]
+    b = beta[view]
+    d00 = perturb_depth_value(depth_rel[src, y, x], a, b, eps)
+    out_depth[view, y, x] = d00
+    p0 = unproject_pixel(float(x), float(y), d00, K0[view])
+    out_screen[view, y, x] = project_point(transform_point(T_0to1[view], p0), K1[view])
+    if y < out_cell_keep.shape[1] and x < out_cell_keep.shape[2]:
+        d01 = perturb_depth_value(depth_rel[src, y, x + 1], a, b, eps)
+        d10 = perturb_depth_value(depth_rel[src, y + 1, x], a, b, eps)
+        d11 = perturb_depth_value(depth_rel[src, y + 1, x + 1], a, b, eps)
+        edge = is_depth_edge(d00, d01, d10, d11, rtol)
+        out_cell_keep[view, y, x] = wp.uint8(0) if edge else wp.uint8(1)
+
+
 # --------------------------------------------------------------------------------------------
 # Launch functions
 
@@ -283,3 +318,65 @@ def cull_depth_edges(depth: Any, *, rtol: float = 0.04, device: Any = None, out:
     out = output(out, "out", shape, wp.uint8, device)
     wp.launch(cull_depth_edges_kernel, dim=shape, inputs=[d, float(rtol)], outputs=[out], device=device)
     return out
+
+
+def grid_from_relative_depth(
+    depth_rel: Any,
+    alpha: Any,
+    beta: Any,
+    K0: Any,
+    T_0to1: Any,
+    K1: Any,
+    *,
+    eps: float = 1e-6,
+    rtol: float = 0.04,
+    device: Any = None,
+    out: tuple[wp.array, wp.array, wp.array] | None = None,
+) -> tuple[wp.array, wp.array, wp.array]:
+    """``perturb_depth`` → ``project_grid_vertices`` → ``cull_depth_edges`` in one launch, with the
+    same results bit for bit: B views' meshes from one relative depth map.
+
+    Args:
+        depth_rel: (H, W) or (B, H, W) float32 relative depth in (0, 1], 0 = no value.
+        alpha, beta: (B,) float32 disparity scale and shift per view (``perturb_depth``).
+        K0, K1: (B, 3, 3) float32 intrinsics of views 0 and 1; T_0to1: (B, 4, 4) float32 poses.
+        eps: ε of eq. 1; rtol: the depth-edge threshold of ``cull_depth_edges``.
+        out: optional (depth0, screen, cell_keep) to write into.
+
+    Returns:
+        (depth0 (B, H, W) float32, screen (B, H, W) wp.vec3, cell_keep (B, H-1, W-1) uint8).
+    """
+    if not rtol > 0:
+        raise InvalidValueError("rtol", f"must be a positive number, got {rtol!r}")
+    device = same_device({"depth_rel": depth_rel, "alpha": alpha}, device)
+    d = to_warp(depth_rel, "depth_rel", wp.float32, device)
+    if d.ndim == 2:
+        d = d.reshape((1, *d.shape))
+    if d.ndim != 3:
+        raise ShapeError("depth_rel", "shape (H, W) or (B, H, W)", tuple(d.shape))
+    if d.shape[1] < 2 or d.shape[2] < 2:
+        raise ShapeError("depth_rel", "H ≥ 2 and W ≥ 2", tuple(d.shape))
+    sizes: dict[str, int] = {}
+    arrays = []
+    for name, value, dtype in (("alpha", alpha, wp.float32), ("beta", beta, wp.float32), ("K0", K0, wp.mat33),
+                               ("T_0to1", T_0to1, wp.mat44), ("K1", K1, wp.mat33)):
+        a = to_warp(value, name, dtype, device)
+        check_shape(name, a, ("B",), sizes)
+        arrays.append(a)
+    n_views = sizes["B"]
+    if d.shape[0] not in (1, n_views):
+        raise ShapeError("depth_rel", f"batch 1 or B={n_views}", tuple(d.shape))
+    shape = (n_views, d.shape[1], d.shape[2])
+    depth0, screen, cells = out if out is not None else (None, None, None)
+    depth0 = output(depth0, "out[0]", shape, wp.float32, device)
+    screen = output(screen, "out[1]", shape, wp.vec3, device)
+    cells = output(cells, "out[2]", (n_views, shape[1] - 1, shape[2] - 1), wp.uint8, device)
+    alpha_w, beta_w, k0, t01, k1 = arrays
+    wp.launch(
+        grid_from_relative_depth_kernel,
+        dim=shape,
+        inputs=[d, int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w, float(eps), k0, t01, k1, float(rtol)],
+        outputs=[depth0, screen, cells],
+        device=device,
+    )
+    return depth0, screen, cells

@@ -438,18 +438,11 @@ def draw_box_pixels(
 
 
 @wp.func
-def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> int:
-    """The first index c ≥ lo with ends[c] > item (ends is non-decreasing; len(ends) if none).
-    Galloping from lo, then bisecting: the next drawn cell is usually lo itself or close by."""
-    n = ends.shape[0]
+def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, hi: int, item: wp.int64) -> int:
+    """The first index c in [lo, hi) with ends[c] > item, by bisection (hi if none; ends is
+    non-decreasing)."""
     a = lo
-    step = int(1)
-    b = lo
-    while b < n and ends[b] <= item:
-        a = b + 1
-        b = lo + step
-        step = step * 2
-    b = wp.min(b, n)
+    b = hi
     while a < b:
         mid = (a + b) >> 1
         if ends[mid] > item:
@@ -457,6 +450,21 @@ def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> 
         else:
             a = mid + 1
     return a
+
+
+@wp.func
+def next_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> int:
+    """``first_end_above`` from lo to the end, galloping first: the next drawn cell is usually lo
+    itself or close by, so this costs O(log distance), not O(log len(ends))."""
+    n = ends.shape[0]
+    a = lo
+    b = lo
+    step = int(1)
+    while b < n and ends[b] <= item:
+        a = b + 1
+        b = lo + step
+        step = step * 2
+    return first_end_above(ends, a, wp.min(b, n), item)
 
 
 @wp.kernel
@@ -535,7 +543,7 @@ def rasterize_box_pixels_kernel(
     while q * chunk < total:
         item = q * chunk
         last = wp.min(item + chunk, total)
-        c = first_end_above(cell_ends, 0, item)
+        c = first_end_above(cell_ends, 0, n_cells, item)
         while item < last:
             begin = wp.int64(0)
             if c > 0:
@@ -558,7 +566,7 @@ def rasterize_box_pixels_kernel(
                     else:
                         offset -= pixels
             if item < last:
-                c = first_end_above(cell_ends, c + 1, item)
+                c = next_end_above(cell_ends, c + 1, item)
         q += wp.int64(n_threads)
 
 
