@@ -70,9 +70,9 @@ def main() -> None:
         for name, fn in rows:
             print(f"  {name:<44} {time_it(fn, args.device, 3, 20):8.3f} ms")
         print(f"  {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
-        for large in (16, 64, 256)[: 1 if d.is_cpu else 3]:
-            for chunk in (4, 8, 16, 32, 64):
-                for threads in (1 << 16, 1 << 18, 1 << 20):
+        for large in (64, 256, 1024)[: 1 if d.is_cpu else 3]:
+            for chunk in (8, 16, 32, 64):
+                for threads in (1 << 18, 1 << 20):
                     fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads, **call)  # noqa: E731
                     ms = time_it(fn, args.device, 2, 10)
                     same = np.array_equal(stage.keys.numpy(), reference)

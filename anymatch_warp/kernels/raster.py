@@ -42,6 +42,7 @@ SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
 SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
 RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel (CUDA)
+SMALL_EXTENT_PX = 64  # triangles whose corners span less (in x and y) are drawn by the balanced pass in int32
 NARROW_COLUMNS = 4  # a box whose last and first columns differ by at least this has its rows narrowed
 RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue (CUDA)
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -130,6 +131,27 @@ def snap(v: float) -> wp.int64:
     return wp.int64(wp.round(v * SUBPIXEL_SCALE))
 
 
+@wp.func
+def inverse_depth_plane(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
+    """1/z over the screen triangle a, b, c (u, v, z) is affine in (u, v): (1/z at a, ∂/∂u, ∂/∂v),
+    so a pixel's depth costs two multiply-adds and one division (``plane_depth``)."""
+    e1x = b[0] - a[0]
+    e1y = b[1] - a[1]
+    e2x = c[0] - a[0]
+    e2y = c[1] - a[1]
+    inv_area = 1.0 / (e1x * e2y - e1y * e2x)
+    iza = 1.0 / a[2]
+    dzb = 1.0 / b[2] - iza
+    dzc = 1.0 / c[2] - iza
+    return wp.vec3(iza, (e2y * dzb - e1y * dzc) * inv_area, (e1x * dzc - e2x * dzb) * inv_area)
+
+
+@wp.func
+def plane_depth(origin: wp.vec2, inv_depth: wp.vec3, px: int, py: int) -> float:
+    """z at pixel centre (px, py) from ``inverse_depth_plane`` about corner a at ``origin``."""
+    return 1.0 / (inv_depth[0] + (float(px) - origin[0]) * inv_depth[1] + (float(py) - origin[1]) * inv_depth[2])
+
+
 # --------------------------------------------------------------------------------------------
 # Kernels
 
@@ -157,10 +179,7 @@ class TriangleSetup:
     y0: int
     y1: int
     origin: wp.vec2
-    e1: wp.vec2
-    e2: wp.vec2
-    inv_area: float
-    inv_z: wp.vec3
+    inv_depth: wp.vec3
     tri: wp.uint64
     slope_ab: wp.float64
     slope_bc: wp.float64
@@ -231,10 +250,7 @@ def setup_grid_triangle(
         return t
     # as screen_barycentrics and perspective_weights compute them, with the divisions hoisted
     t.origin = wp.vec2(a[0], a[1])
-    t.e1 = wp.vec2(b[0] - a[0], b[1] - a[1])
-    t.e2 = wp.vec2(c[0] - a[0], c[1] - a[1])
-    t.inv_area = 1.0 / (t.e1[0] * t.e2[1] - t.e1[1] * t.e2[0])
-    t.inv_z = wp.vec3(1.0 / a[2], 1.0 / b[2], 1.0 / c[2])
+    t.inv_depth = inverse_depth_plane(a, b, c)
     t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
     t.slope_ab = wp.float64(0.0)
     t.slope_bc = wp.float64(0.0)
@@ -304,7 +320,9 @@ def edge_ties(t: TriangleSetup) -> wp.vec3i:
 
 @wp.func
 def offer_depth(
-    t: TriangleSetup,
+    origin: wp.vec2,
+    inv_depth: wp.vec3,
+    tri: wp.uint64,
     view: int,
     px: int,
     py: int,
@@ -312,14 +330,11 @@ def offer_depth(
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    """Offer the triangle's depth at a covered pixel centre (px, py) to the nearest-wins key."""
-    dx = float(px) - t.origin[0]
-    dy = float(py) - t.origin[1]
-    lb = (dx * t.e2[1] - dy * t.e2[0]) * t.inv_area
-    lc = (t.e1[0] * dy - t.e1[1] * dx) * t.inv_area
-    z = 1.0 / ((1.0 - lb - lc) * t.inv_z[0] + lb * t.inv_z[1] + lc * t.inv_z[2])
+    """Offer triangle ``tri``'s depth at a covered pixel centre (px, py) to the nearest-wins key.
+    Every pass computes it this way, so the key does not depend on which pass drew the pixel."""
+    z = plane_depth(origin, inv_depth, px, py)
     if z > 0.0 and z < 3.0e38:
-        key = (wp.uint64(float_bits(z)) << _SHIFT) | t.tri
+        key = (wp.uint64(float_bits(z)) << _SHIFT) | tri
         wp.atomic_min(out_keys, view, py, px, key)
         if count_hits != 0:
             wp.atomic_add(out_hits, view, py, px, 1)
@@ -348,7 +363,7 @@ def draw_row(
         if (e0 > zero or (e0 == zero and ties[0] != 0)) and (e1 > zero or (e1 == zero and ties[1] != 0)) and (
             e2 > zero or (e2 == zero and ties[2] != 0)
         ):
-            offer_depth(t, view, px, py, count_hits, out_keys, out_hits)
+            offer_depth(t.origin, t.inv_depth, t.tri, view, px, py, count_hits, out_keys, out_hits)
         e0 += step[0]
         e1 += step[1]
         e2 += step[2]
@@ -407,34 +422,75 @@ def draw_triangle_rows(
         py += row_step
 
 
+@wp.struct
+class PixelSetup:
+    """A small triangle as the balanced pass tests it, in few registers: its oriented edge
+    functions as exact int32 planes over its box, E_k(px, py) = at_box[k] + step_x[k]·(px − x0) +
+    step_y[k]·(py − y0) (``fits_pixel_pass`` keeps every value below 2^31), the fill rule's
+    tie-break per edge (bit k of ``ties``), the box's first pixel and last column, and the depth
+    plane of ``offer_depth``."""
+
+    at_box: wp.vec3i
+    step_x: wp.vec3i
+    step_y: wp.vec3i
+    ties: int
+    x0: int
+    y0: int
+    x1: int
+    origin: wp.vec2
+    inv_depth: wp.vec3
+    tri: wp.uint64
+
+
+@wp.func
+def fits_pixel_pass(t: TriangleSetup) -> bool:
+    """Whether the triangle's snapped corners span less than ``SMALL_EXTENT_PX`` in x and in y:
+    then every edge value over its box fits in an int32 (|E| ≤ 2·(2^14)² = 2^29)."""
+    lim = wp.int64(SMALL_EXTENT_PX * (1 << SUBPIXEL_BITS))
+    span_x = wp.max(wp.max(t.ax, t.bx), t.cx) - wp.min(wp.min(t.ax, t.bx), t.cx)
+    span_y = wp.max(wp.max(t.ay, t.by), t.cy) - wp.min(wp.min(t.ay, t.by), t.cy)
+    return span_x < lim and span_y < lim
+
+
+@wp.func
+def pixel_setup(t: TriangleSetup) -> PixelSetup:
+    """``PixelSetup`` of a triangle that ``fits_pixel_pass`` (exact: integer values, as
+    ``edge_values``)."""
+    p = PixelSetup()
+    e = edge_values(t, t.x0, t.y0)
+    p.at_box = wp.vec3i(int(e[0]), int(e[1]), int(e[2]))
+    sx = edge_column_steps(t)
+    p.step_x = wp.vec3i(int(sx[0]), int(sx[1]), int(sx[2]))
+    step = wp.int64(SUBPIXEL_SCALE)
+    p.step_y = wp.vec3i(int(t.sign * (t.bx - t.ax) * step), int(t.sign * (t.cx - t.bx) * step), int(t.sign * (t.ax - t.cx) * step))
+    ties = edge_ties(t)
+    p.ties = ties[0] | (ties[1] << 1) | (ties[2] << 2)
+    p.x0 = t.x0
+    p.y0 = t.y0
+    p.x1 = t.x1
+    p.origin = t.origin
+    p.inv_depth = t.inv_depth
+    p.tri = t.tri
+    return p
+
+
+@wp.func
+def covers_pixel(p: PixelSetup, px: int, py: int) -> bool:
+    """The fill rule at pixel centre (px, py) of the box, in int32 arithmetic."""
+    dx = px - p.x0
+    dy = py - p.y0
+    e0 = p.at_box[0] + p.step_x[0] * dx + p.step_y[0] * dy
+    e1 = p.at_box[1] + p.step_x[1] * dx + p.step_y[1] * dy
+    e2 = p.at_box[2] + p.step_x[2] * dx + p.step_y[2] * dy
+    return (e0 > 0 or (e0 == 0 and (p.ties & 1) != 0)) and (e1 > 0 or (e1 == 0 and (p.ties & 2) != 0)) and (
+        e2 > 0 or (e2 == 0 and (p.ties & 4) != 0)
+    )
+
+
 @wp.func
 def box_pixels(t: TriangleSetup) -> wp.int64:
     """Pixels in the triangle's box (what the balanced pass tests for it)."""
     return wp.int64(t.x1 - t.x0 + 1) * wp.int64(t.y1 - t.y0 + 1)
-
-
-@wp.func
-def draw_box_pixels(
-    t: TriangleSetup,
-    view: int,
-    first: wp.int64,
-    count: wp.int64,
-    count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
-):
-    """Test ``count`` pixels of the triangle's box from its ``first`` (row-major within the box)."""
-    width = wp.int64(t.x1 - t.x0 + 1)
-    row = first // width
-    py = t.y0 + int(row)
-    px = t.x0 + int(first - row * width)
-    left = int(count)
-    while left > 0:
-        last = wp.min(t.x1, px + left - 1)
-        draw_row(t, view, px, last, py, count_hits, out_keys, out_hits)
-        left -= last - px + 1
-        px = t.x0
-        py += 1
 
 
 @wp.func
@@ -476,13 +532,14 @@ def count_cell_pixels_kernel(
     width1: int,
     large_pixels: int,
     out_cell_pixels: wp.array(dtype=wp.int64),
-    out_cell_items: wp.array3d(dtype=wp.uint8),
+    out_cell_items: wp.array3d(dtype=wp.int32),
     out_large: wp.array(dtype=wp.vec4i),
     out_large_count: wp.array(dtype=wp.int32),
 ):
-    # Pass 1 of 2, one thread per cell: how many box pixels its triangles give the balanced pass
-    # (bit k of ``out_cell_items``: triangle k is among them). A triangle whose box exceeds
-    # ``large_pixels`` goes to the large-triangle queue instead, while it has room.
+    # Pass 1, one thread per cell: how many box pixels its triangles give the balanced pass (bit
+    # k of ``out_cell_items``: triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box exceeds
+    # ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
+    # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
     view, i, j = wp.tid()
     cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
     n = wp.int64(0)
@@ -504,17 +561,22 @@ def count_cell_pixels_kernel(
             t = setup_grid_triangle(a, b, p10, cell_keep, near, width, height1, width1, view, i, j, k)
             if t.valid != 0:
                 pixels = box_pixels(t)
-                queued = False
-                if pixels > wp.int64(large_pixels) and out_large.shape[0] > 0:
-                    slot = wp.atomic_add(out_large_count, 0, 1)
-                    if slot < out_large.shape[0]:
-                        out_large[slot] = wp.vec4i(view, i, j, k)
-                        queued = True
-                if not queued:
+                if pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
+                    if k == 0:
+                        items = items | (int(pixels) << 4)
                     n += pixels
                     items = items | (1 << k)
+                else:
+                    queued = False
+                    if out_large.shape[0] > 0:
+                        slot = wp.atomic_add(out_large_count, 0, 1)
+                        if slot < out_large.shape[0]:
+                            out_large[slot] = wp.vec4i(view, i, j, k)
+                            queued = True
+                    if not queued:
+                        items = items | (4 << k)  # the queue is full: drawn by rasterize_overflow_kernel
     out_cell_pixels[cell] = n
-    out_cell_items[view, i, j] = wp.uint8(items)
+    out_cell_items[view, i, j] = items
 
 
 @wp.kernel
@@ -525,48 +587,67 @@ def rasterize_box_pixels_kernel(
     count_hits: int,
     chunk: wp.int64,
     n_threads: int,
-    cell_items: wp.array3d(dtype=wp.uint8),
+    cell_items: wp.array3d(dtype=wp.int32),
     cell_ends: wp.array(dtype=wp.int64),
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # Pass 2 of 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
-    # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels at a time,
-    # found by a binary search, so every thread does the same work however sparse the covered
-    # cells and however uneven their triangles (one thread per cell idled most of a warp).
+    # Pass 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
+    # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels of it, found
+    # by one binary search. The loop is flat, one pixel per iteration, so the lanes of a warp stay
+    # in step: they all test a pixel each iteration, and only those whose triangle ran out set up
+    # the next one (a loop nest of cells, triangles and rows would let the lanes drift apart and
+    # the warp run their paths one after another).
     tid = wp.tid()
     n_cells = cell_ends.shape[0]
     total = cell_ends[n_cells - 1]
     per_view = cell_keep.shape[1] * cell_keep.shape[2]
     cols = cell_keep.shape[2]
+    height1 = out_keys.shape[1]
+    width1 = out_keys.shape[2]
+    p = PixelSetup()
+    view = int(0)
+    px = int(0)
+    py = int(0)
     q = wp.int64(tid)
     while q * chunk < total:
         item = q * chunk
         last = wp.min(item + chunk, total)
         c = first_end_above(cell_ends, 0, n_cells, item)
+        triangle_end = item  # no triangle yet: set one up at the first pixel
         while item < last:
-            begin = wp.int64(0)
-            if c > 0:
-                begin = cell_ends[c - 1]
-            view = c // per_view
-            rest = c - view * per_view
-            i = rest // cols
-            j = rest - i * cols
-            mask = int(cell_items[view, i, j])
-            offset = item - begin
-            for k in range(2):
-                if item < last and ((mask >> k) & 1) != 0:
-                    t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-                    pixels = box_pixels(t)
-                    if offset < pixels:
-                        count = wp.min(pixels - offset, last - item)
-                        draw_box_pixels(t, view, offset, count, count_hits, out_keys, out_hits)
-                        item += count
-                        offset = wp.int64(0)
-                    else:
-                        offset -= pixels
-            if item < last:
-                c = next_end_above(cell_ends, c + 1, item)
+            if item >= triangle_end:  # the triangle holding this pixel: its cell, then k
+                if item >= cell_ends[c]:
+                    c = next_end_above(cell_ends, c + 1, item)
+                begin = wp.int64(0)
+                if c > 0:
+                    begin = cell_ends[c - 1]
+                view = c // per_view
+                rest = c - view * per_view
+                i = rest // cols
+                j = rest - i * cols
+                items = cell_items[view, i, j]
+                offset = item - begin
+                first = wp.int64(items >> 4)  # triangle 0's pixels (0 unless bit 0)
+                k = int(0)
+                if offset >= first:  # the pixel is triangle 1's
+                    k = 1
+                    offset -= first
+                t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
+                pixels = box_pixels(t)
+                p = pixel_setup(t)
+                width = wp.int64(t.x1 - t.x0 + 1)
+                row = offset // width
+                py = t.y0 + int(row)
+                px = t.x0 + int(offset - row * width)
+                triangle_end = item + pixels - offset
+            if covers_pixel(p, px, py):
+                offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+            item += wp.int64(1)
+            px += 1
+            if px > p.x1:
+                px = p.x0
+                py += 1
         q += wp.int64(n_threads)
 
 
@@ -597,6 +678,28 @@ def rasterize_large_kernel(
         if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
             draw_triangle_rows(t, e[0], t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
         slot += n_groups
+
+
+@wp.kernel
+def rasterize_overflow_kernel(
+    screen: wp.array3d(dtype=wp.vec3),
+    cell_keep: wp.array3d(dtype=wp.uint8),
+    near: float,
+    count_hits: int,
+    cell_items: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    # The triangles the queue had no room for (bits 2, 3 of cell_items), each drawn by its
+    # cell's thread with the rows' spans; a cell without any leaves at once.
+    view, i, j = wp.tid()
+    mask = (cell_items[view, i, j] >> 2) & 3
+    if mask == 0:
+        return
+    for k in range(2):
+        if ((mask >> k) & 1) != 0:
+            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+            draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
 
 
 @wp.func
@@ -726,7 +829,8 @@ class RasterWorkspace:
     loop makes one with ``make_raster_workspace`` and passes it each time (no allocation).
 
     cell_pixels, cell_ends: (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass
-    and their inclusive prefix sum; cell_items: (B, H−1, W−1) uint8, bit k = triangle k is in it.
+    and their inclusive prefix sum; cell_items: (B, H−1, W−1) int32, bit k: triangle k is in it,
+    bit k + 2: triangle k is left to the overflow pass, bits 4 and up: triangle 0's box pixels.
     large: (capacity,) wp.vec4i (view, i, j, k) of the queued large triangles; large_count: (1,) int32.
     """
 
@@ -757,7 +861,7 @@ def make_raster_workspace(
     return RasterWorkspace(
         cell_pixels=wp.empty(n_cells, dtype=wp.int64, device=device),
         cell_ends=wp.empty(n_cells, dtype=wp.int64, device=device),
-        cell_items=wp.empty((b, h - 1, w - 1), dtype=wp.uint8, device=device),
+        cell_items=wp.empty((b, h - 1, w - 1), dtype=wp.int32, device=device),
         large=wp.empty(int(large_capacity), dtype=wp.vec4i, device=device),
         large_count=wp.zeros(1, dtype=wp.int32, device=device),
     )
@@ -852,6 +956,13 @@ def rasterize_grid(
         rasterize_box_pixels_kernel,
         dim=threads,
         inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
+        outputs=[out, hits],
+        device=device,
+    )
+    wp.launch(
+        rasterize_overflow_kernel,
+        dim=tuple(m.shape),
+        inputs=[s, m, float(near), count_hits, ws.cell_items],
         outputs=[out, hits],
         device=device,
     )
