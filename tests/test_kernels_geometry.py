@@ -169,6 +169,29 @@ def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     assert (ref_hits > 0).mean() > 0.3
 
 
+def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, rng):
+    """Triangles magnified ~60× (corners up to just under SMALL_EXTENT_PX apart, boxes up to
+    64×64 pixels) go to the balanced pass, whose int32 edge values are then near their bound,
+    or, spanning more, to the queue; both cover exactly the reference's pixels."""
+    h, w, size1 = 4, 5, (190, 230)
+    depth = smooth_depth(rng, 2, h, w, 1.0, 1.2)
+    K0 = random_intrinsics(rng, 2, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
+    K1 = random_intrinsics(rng, 2, *size1, f=(1.1, 1.5), c=(0.45, 0.55))  # cells ~60 px wide
+    T = random_poses(rng, 2, angle=0.3, trans=0.02)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
+    ws = raster.make_raster_workspace(screen.shape, device=device)
+    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=1 << 16, workspace=ws, device=device, out_hits=hits).numpy()
+    items = ws.cell_items.numpy()
+    assert (items & 3).any() and int(ws.large_count.numpy()[0]) > 0  # both passes drew
+    assert (items >> 4).max() > 1000  # a triangle-0 box of over 1,000 pixels in the balanced pass
+    winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
+    np.testing.assert_array_equal(hits.numpy(), ref_hits)
+    assert (ref_hits > 0).mean() > 0.3
+
+
 def test_resolve_matches_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
     attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], 4)).astype(np.float32)

@@ -883,12 +883,14 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    Three launches and a scan, with no host synchronisation: one thread per cell counts the box
+    Four launches and a scan, with no host synchronisation: one thread per cell counts the box
     pixels of its two triangles; a prefix sum lays all those pixels out as one list; a balanced
-    launch tests them in equal chunks per thread. Triangles whose box exceeds ``large_pixels``
+    launch tests them in equal chunks per thread, one pixel per iteration, in int32. Triangles
+    whose box exceeds ``large_pixels`` or whose corners span ``SMALL_EXTENT_PX`` or more
     (surfaces magnified near the camera can span the whole view) are queued instead for a launch
-    with ``RASTER_LANES`` threads each, which test only the rows' spans. The result does not
-    depend on who draws what (an atomic min), bit for bit.
+    with ``RASTER_LANES`` threads each, which test only the rows' spans; those the queue has no
+    room for are drawn by their cell's thread in a last launch. The result does not depend on
+    who draws what (an atomic min on keys that every pass computes alike), bit for bit.
 
     Args:
         screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
@@ -897,7 +899,6 @@ def rasterize_grid(
         near: triangles with any corner at z < near are rejected.
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
-            Large triangles beyond its queue's capacity are drawn by the balanced pass.
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
             (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
             chunk). They change the speed only, never the result.
