@@ -16,11 +16,13 @@ ground truth stays exact: the surface point a pixel reports projects onto that p
 
 The nearest surface wins by a 64-bit ``atomic_min`` on ``(float bits of z ≪ 32) | tri``: positive
 floats order like their bits, and the triangle id breaks ties, so the result is deterministic
-whoever draws which pixel. That leaves the schedule free. Most cells of a view land outside view 1
-or are culled, and the triangles that remain differ in size, so one thread per cell would leave most
-lanes of a warp idle. Instead, one thread per cell counts its triangles' box pixels, a prefix sum
-lays every box pixel of the batch out as one list, and a balanced launch tests that list in equal
-chunks per thread. Triangles magnified beyond ``large_pixels`` are queued for a launch that gives
+whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
+triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
+in its own thread lets the lanes of a warp walk different triangles, rows and pixels, so the warp
+runs their paths one after another. Instead, one thread per cell counts its triangles' box
+pixels, a prefix sum lays every box pixel of the batch out as one list, and a balanced launch
+tests that list in a flat loop, one pixel per lane per iteration, in int32 for triangles whose
+corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives
 each one many threads, and those threads test only the rows' spans.
 """
 
