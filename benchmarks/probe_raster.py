@@ -65,7 +65,14 @@ def main() -> None:
             queue = old.make_large_triangle_queue(old.DEFAULT_QUEUE_CAPACITY, device=d)
             old_keys = wp.empty_like(stage.keys)
             old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)
-            print(f"  baseline keys identical: {np.array_equal(old_keys.numpy(), reference)}")
+            # the depth formula changed since some baselines (one inverse-depth plane): compare the
+            # triangle at each pixel exactly and the depth within a few float32 ulps
+            base = old_keys.numpy()
+            covered = reference != raster.EMPTY_KEY
+            z_new, z_old = (np.uint32(reference >> 32).view(np.float32), np.uint32(base >> 32).view(np.float32))
+            rel = np.abs(z_new[covered].astype(np.float64) - z_old[covered]) / z_old[covered]
+            print(f"  baseline: keys identical {np.array_equal(base, reference)}, same triangle everywhere "
+                  f"{np.array_equal(base & 0xFFFFFFFF, reference & 0xFFFFFFFF)}, depth max rel diff {rel.max(initial=0):.2e}")
             rows.append((f"baseline {args.baseline}", lambda: old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)))
         for name, fn in rows:
             print(f"  {name:<44} {time_it(fn, args.device, 3, 20):8.3f} ms")
