@@ -581,6 +581,18 @@ def test_npz_round_trip(tmp_path, rng):
     import zipfile
 
     assert {i.date_time for i in zipfile.ZipFile(path).infolist()} == {(1980, 1, 1, 0, 0, 0)}
+    # members are raw deflate at the fast level (the event times barely compress; level 6 made
+    # this file most of a pair's write time)
+    import io
+    import zlib
+
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo("t.npy")
+        buffer = io.BytesIO()
+        np.lib.format.write_array(buffer, stream.t, allow_pickle=False)
+        packer = zlib.compressobj(ev.EVENT_FILE_DEFLATE_LEVEL, zlib.DEFLATED, -15)
+        assert info.compress_type == zipfile.ZIP_DEFLATED
+        assert info.compress_size == len(packer.compress(buffer.getvalue()) + packer.flush())
     broken = tmp_path / "broken.npz"
     broken.write_bytes(path.read_bytes()[:100])
     with pytest.raises(InputError, match="broken"):

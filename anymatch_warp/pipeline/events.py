@@ -38,6 +38,7 @@ RGB (0, 0, 255), negative red RGB (255, 0, 0), a pixel's last event wins) and ``
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -55,6 +56,7 @@ from anymatch_warp.config import config_from_dict
 from anymatch_warp.pipeline.view import rotation_from_angles, synthesize_views
 
 FORMAT_VERSION = 1  # of the .npz event-stream file
+EVENT_FILE_DEFLATE_LEVEL = 1  # zlib level of its members (see save_events)
 
 POSITIVE_RGB, NEGATIVE_RGB, BACKGROUND_RGB = event_kernels.POSITIVE_RGB, event_kernels.NEGATIVE_RGB, event_kernels.BACKGROUND_RGB
 
@@ -640,13 +642,16 @@ def save_events(path: str | Path, stream: EventStream, params: Mapping[str, Any]
     }
     tmp = path.with_name(path.name + ".tmp")
     # np.savez's layout (one .npy member per key, deflated), but with a fixed member date, so the
-    # same events give the same bytes (np.savez stamps the write time)
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    # same events give the same bytes (np.savez stamps the write time). Deflate level 1: the
+    # event times are nearly incompressible, and level 6 took 5× as long for 3% smaller files,
+    # most of a pair's write time (docs/PERFORMANCE.md).
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
         for key, value in members.items():
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
-            with archive.open(info, "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
+            archive.writestr(info, buffer.getbuffer(), compresslevel=EVENT_FILE_DEFLATE_LEVEL)
     os.replace(tmp, path)
 
 
