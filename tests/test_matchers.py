@@ -70,6 +70,37 @@ def test_sift_options():
         mm.SiftMatcher(ratio=1.5)
 
 
+def test_sift_reuses_image0_features_and_matches_as_without():
+    img0, img1 = _warped_pair()
+    img2 = cv2.warpPerspective(img0, np.linalg.inv(_H), (192, 192))
+    fresh = [mm.SiftMatcher().match(img0, other) for other in (img1, img2)]
+
+    class CountingSift:  # cv2's SIFT cannot be patched; wrap it to count detections
+        def __init__(self, sift):
+            self.sift, self.calls = sift, 0
+
+        def detectAndCompute(self, *args):
+            self.calls += 1
+            return self.sift.detectAndCompute(*args)
+
+    m = mm.SiftMatcher()
+    m._sift = CountingSift(m._sift)
+    again = [m.match(img0, other) for other in (img1, img2, img1)]
+    assert m._sift.calls == 4  # image0 once, then each image1
+    for a, b in zip(again, fresh + fresh[:1]):
+        assert np.array_equal(a.kpts0, b.kpts0) and np.array_equal(a.kpts1, b.kpts1)
+        assert np.array_equal(a.confidence, b.confidence)
+    # another image0 (a crop of it, then another image) is detected anew
+    m.match(np.ascontiguousarray(img0[:96]), img1)
+    m.match(img2, img1)
+    assert m._sift.calls == 8
+    for k in range(mm.SiftMatcher.FEATURES0_CACHED + 1):  # a bounded cache: the oldest goes
+        m.match(np.roll(img0, k + 1, axis=1), img1)
+    calls = m._sift.calls
+    m.match(img0, img1)
+    assert m._sift.calls == calls + 2
+
+
 def test_dis_sizes_and_consistency():
     img0 = _astronaut(160)
     # image 1 at another size: coordinates come back in its own pixel frame

@@ -30,10 +30,13 @@ and a missing or unusable weights file is a one-line :class:`~anymatch_warp.erro
 
 from __future__ import annotations
 
+import hashlib
 import inspect
 import shlex
 import subprocess
 import tempfile
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -165,11 +168,30 @@ class SiftMatcher:
             raise ConfigError(f"sift max_keypoints: expected >= 0, got {max_keypoints!r}")
         self.ratio, self.mutual, self.max_keypoints = float(ratio), bool(mutual), int(max_keypoints)
         self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=float(contrast_threshold))
+        # image0's features by content digest: the render verifies every novel view of a source
+        # against the same image0, and detection is ~half of a match
+        self._features0: OrderedDict[bytes, tuple] = OrderedDict()
+        self._features0_lock = threading.Lock()
+
+    FEATURES0_CACHED = 8  # image0s whose features are kept (a pool works on a few sources at once)
+
+    def _image0_features(self, gray: np.ndarray) -> tuple:
+        key = hashlib.blake2b(gray.tobytes(), digest_size=16, person=str(gray.shape).encode()[:16]).digest()
+        with self._features0_lock:
+            if key in self._features0:
+                self._features0.move_to_end(key)
+                return self._features0[key]
+        features = self._sift.detectAndCompute(gray, None)
+        with self._features0_lock:
+            self._features0[key] = features
+            while len(self._features0) > self.FEATURES0_CACHED:
+                self._features0.popitem(last=False)
+        return features
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
         """image0, image1: (H, W, 3) uint8 RGB (or gray) → Matches (empty when either has < 2 keypoints)."""
         g0, g1 = _gray(as_rgb_uint8(image0, "image0")), _gray(as_rgb_uint8(image1, "image1"))
-        kp0, d0 = self._sift.detectAndCompute(g0, None)
+        kp0, d0 = self._image0_features(g0)
         kp1, d1 = self._sift.detectAndCompute(g1, None)
         if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
             return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
