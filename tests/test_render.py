@@ -85,6 +85,44 @@ def test_writer_writes_nan_as_null_and_rejected_to_their_folder(tmp_path):
     assert meta["x"] is None and meta["pck"] is None and meta["K0"] == np.eye(3).tolist()
 
 
+def test_writer_links_files_a_pair_shares_with_an_earlier_one(tmp_path):
+    from anymatch_warp.pipeline.events import EventStream, load_events
+
+    rng = np.random.default_rng(5)
+    image0 = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+    n = 50
+    stream = EventStream(rng.integers(0, 8, n).astype(np.int32), rng.integers(0, 8, n).astype(np.int32),
+                         np.sort(rng.random(n)), rng.choice([-1, 1], n).astype(np.int8), 8, 8)
+    params = {"seed": 3, "c_pos": np.full((8, 8), 0.2, np.float32)}
+    w = DatasetWriter(tmp_path)
+    w.open({})
+
+    def write(pid, image1, stream=stream, params=params):
+        files = PairFiles(images={"image0": image0, "image1": image1}, events=(stream, params))
+        w.write_pair({"pair_id": pid, "kept": True}, files)
+        return tmp_path / "pairs" / pid
+
+    a = write("a", np.zeros((8, 8, 3), np.uint8))
+    b = write("b", np.ones((8, 8, 3), np.uint8))
+    ino = lambda p: p.stat().st_ino  # noqa: E731
+    assert ino(a / "image0.png") == ino(b / "image0.png") and ino(a / "events0.npz") == ino(b / "events0.npz")
+    assert ino(a / "image1.png") != ino(b / "image1.png")
+    got, got_params = load_events(b / "events0.npz")
+    assert got.t.tobytes() == stream.t.tobytes() and got_params["seed"] == 3
+    # other content is written anew: another threshold map, another parameter
+    c = write("c", np.ones((8, 8, 3), np.uint8), params={**params, "c_pos": np.full((8, 8), 0.3, np.float32)})
+    d = write("d", np.ones((8, 8, 3), np.uint8), params={**params, "seed": 4})
+    assert len({ino(p / "events0.npz") for p in (a, c, d)}) == 3
+    assert load_events(d / "events0.npz")[1]["seed"] == 4
+    # the file written first is gone (e.g. a rerun's clean-up): the others' links stay whole, and
+    # the next pair writes the file anew
+    (a / "image0.png").unlink()
+    e = write("e", np.zeros((8, 8, 3), np.uint8))
+    assert (e / "image0.png").read_bytes() == (b / "image0.png").read_bytes()
+    assert ino(e / "image0.png") != ino(b / "image0.png")
+    assert ino(e / "events0.npz") == ino(a / "events0.npz")
+
+
 def test_parse_demo():
     assert parse_demo("demo:3") == 3 and parse_demo("photos/") is None
     for bad in ("demo:", "demo:0", "demo:x"):

@@ -19,10 +19,12 @@ half-written manifest line, and removes pair folders that never got their row.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -89,6 +91,19 @@ def _nan_to_none(value: Any) -> Any:
     return value
 
 
+def content_digest(kind: str, *parts: Any) -> bytes:
+    """A digest of arrays' (shape, dtype, bytes) and strings: same digest, same file content."""
+    h = hashlib.blake2b(kind.encode(), digest_size=20)
+    for part in parts:
+        if isinstance(part, str):
+            h.update(b"s%d:" % len(part) + part.encode())
+        else:
+            a = np.ascontiguousarray(part)
+            h.update(f"a{a.shape}{a.dtype.str}:".encode())
+            h.update(a.data)
+    return h.digest()
+
+
 def read_rows(path: Path, *, repair: bool) -> list[dict]:
     """Rows of a JSONL file; a trailing line without newline (a killed append) is dropped and,
     with ``repair``, cut from the file."""
@@ -133,10 +148,16 @@ class DatasetWriter:
     ``w.discard`` / ``w.record_failure`` as work finishes; ``w.finished`` holds the pair ids done.
     """
 
+    LINKED_RECENT = 64  # files remembered for hard-linking (a source's pairs finish close together)
+
     def __init__(self, out: str | Path):
         self.out = Path(out)
         self._lock = threading.Lock()
         self.finished: set[str] = set()
+        # content digest → (pair id, file name) of a written file of that content: the pairs of one
+        # source share image0, its IR and event images and its event stream, which are hard-linked
+        # rather than written again
+        self._written: OrderedDict[bytes, tuple[str, str]] = OrderedDict()
 
     # ---- run start ------------------------------------------------------------------------
 
@@ -230,7 +251,10 @@ class DatasetWriter:
         tmp.mkdir(parents=True)
         names: dict[str, str] = {}
         for name, image in files.images.items():
-            write_png(tmp / f"{name}.png", image)
+            digest = content_digest("png", image)
+            if not self._link_written(digest, tmp / f"{name}.png"):
+                write_png(tmp / f"{name}.png", image)
+                self._remember_written(digest, pair_id, f"{name}.png")
             names[name] = f"{name}.png"
         for name, array in files.arrays.items():
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(array), allow_pickle=False)
@@ -239,7 +263,13 @@ class DatasetWriter:
             from anymatch_warp.pipeline.events import save_events
 
             stream, params = files.events
-            save_events(tmp / "events0.npz", stream, params)
+            digest = content_digest(
+                "events", stream.x, stream.y, stream.t, stream.p, np.array([stream.height, stream.width]),
+                to_json({k: v for k, v in params.items() if not isinstance(v, np.ndarray)}, sort_keys=True),
+                *(params[k] for k in sorted(params) if isinstance(params[k], np.ndarray)))
+            if not self._link_written(digest, tmp / "events0.npz"):
+                save_events(tmp / "events0.npz", stream, params)
+                self._remember_written(digest, pair_id, "events0.npz")
             names["events0"] = "events0.npz"
         names["meta"] = "meta.json"
         full = {"pair_id": pair_id, "format_version": FORMAT_VERSION, **{k: v for k, v in row.items() if k != "pair_id"}}
@@ -252,6 +282,30 @@ class DatasetWriter:
         with self._lock:
             self.finished.add(pair_id)
         return full
+
+    def _remember_written(self, digest: bytes, pair_id: str, file_name: str) -> None:
+        with self._lock:
+            self._written[digest] = (pair_id, file_name)
+            self._written.move_to_end(digest)
+            while len(self._written) > self.LINKED_RECENT:
+                self._written.popitem(last=False)
+
+    def _link_written(self, digest: bytes, path: Path) -> bool:
+        """Hard-link ``path`` to a complete file of the same content written earlier, in its pair's
+        temporary or final folder; False if there is none (or it is gone, or the file system has
+        no hard links): then the caller writes the file."""
+        with self._lock:
+            earlier = self._written.get(digest)
+        if earlier is None:
+            return False
+        pair_id, file_name = earlier
+        for parent in (TMP_DIR, PAIRS_DIR, REJECTED_DIR):  # in that order: the folder is renamed once
+            try:
+                os.link(self.out / parent / pair_id / file_name, path)
+                return True
+            except OSError:
+                continue
+        return False
 
     def discard(self, row: Mapping[str, Any]) -> None:
         """Record a pair that was computed but not written (``reason``: overlap or verify)."""
