@@ -3,20 +3,72 @@
 Runs ``Renderer`` on ``demo:N`` at 512² with all modalities, OpenCV inpainting and SIFT
 verification (the defaults of ``anymatch-warp render``), after one warm-up image so Warp's kernel
 compilation and scikit-image's texture loading are not counted, and prints pairs/s (pairs
-processed, i.e. kept + rejected, and pairs written) and the time per stage.
+processed, i.e. kept + rejected, and pairs written) and the time per stage. ``--files`` also
+times each kind of file the writer makes (files linked to an earlier pair's cost nothing and are
+not counted) and the output's size on disk, each linked file once.
 
-    python benchmarks/bench_render.py --images 8 --device cpu
+    python benchmarks/bench_render.py --images 8 --device cpu [--files]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
 import warp as wp
+
+
+@contextlib.contextmanager
+def timed_file_writes(table: dict):
+    """Wrap the writer's PNG, npy and event-file writes; table[kind] = [seconds, files, bytes]."""
+    import numpy as np
+
+    from anymatch_warp.pipeline import events, writer
+
+    lock = __import__("threading").Lock()
+
+    def wrap(fn, kind_of):
+        def timed(path, *args, **kwargs):
+            t = time.perf_counter()
+            out = fn(path, *args, **kwargs)
+            dt = time.perf_counter() - t
+            p = Path(path) if Path(path).exists() else Path(f"{path}.npy")
+            with lock:
+                row = table.setdefault(kind_of(Path(path)), [0.0, 0, 0])
+                row[0] += dt
+                row[1] += 1
+                row[2] += p.stat().st_size
+            return out
+        return timed
+
+    saved = writer.write_png, writer.np.save, events.save_events
+    writer.write_png = wrap(writer.write_png, lambda p: p.name)
+    writer.np = type("numpy_with_timed_save", (), {"save": staticmethod(wrap(np.save, lambda p: p.name)),
+                                                   "__getattr__": lambda self, k: getattr(np, k)})()
+    events.save_events = wrap(events.save_events, lambda p: p.name)
+    try:
+        yield table
+    finally:
+        writer.write_png, events.save_events = saved[0], saved[2]
+        writer.np = np
+
+
+def disk_bytes(root: Path) -> tuple[int, int]:
+    """(bytes counting each hard-linked file once, bytes counting every path)."""
+    seen, once, every = set(), 0, 0
+    for p in root.rglob("*"):
+        if p.is_file():
+            st = p.stat()
+            every += st.st_size
+            if (st.st_dev, st.st_ino) not in seen:
+                seen.add((st.st_dev, st.st_ino))
+                once += st.st_size
+    return once, every
 
 
 def main() -> None:
@@ -26,6 +78,7 @@ def main() -> None:
     parser.add_argument("--pairs-per-image", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--files", action="store_true", help="time each kind of file written; size on disk")
     args = parser.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     from anymatch_warp.pipeline.render import RenderConfig, Renderer
@@ -34,9 +87,12 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench-render-"))
     try:
         Renderer("demo:1", tmp / "warmup", config).run()
-        t = time.perf_counter()
-        result = Renderer(f"demo:{args.images}", tmp / "out", config).run()
-        wall = time.perf_counter() - t
+        files: dict = {}
+        with timed_file_writes(files) if args.files else contextlib.nullcontext():
+            t = time.perf_counter()
+            result = Renderer(f"demo:{args.images}", tmp / "out", config).run()
+            wall = time.perf_counter() - t
+        size = disk_bytes(tmp / "out") if args.files else None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     s = result.stats
@@ -49,6 +105,13 @@ def main() -> None:
     print(f"{'stage':<12}{'seconds':>9}{'share':>8}{'s/pair':>9}   (summed over threads)")
     for stage, sec in s.stage_seconds.items():
         print(f"{stage:<12}{sec:>9.2f}{sec / total:>8.1%}{sec / max(processed, 1):>9.3f}")
+    if args.files:
+        print(f"{'file':<20}{'written':>8}{'s/file':>9}{'KiB/file':>10}   (of {s.pairs_written} pairs; the rest are links)")
+        for name, (sec, n, nbytes) in sorted(files.items(), key=lambda kv: -kv[1][0]):
+            print(f"{name:<20}{n:>8}{sec / n:>9.4f}{nbytes / n / 1024:>10.1f}")
+        once, every = size
+        print(f"output on disk {once / 2**20:.1f} MiB ({once / max(s.pairs_written, 1) / 2**20:.2f} MiB/pair); "
+              f"{every / 2**20:.1f} MiB counting every linked path")
 
 
 if __name__ == "__main__":
