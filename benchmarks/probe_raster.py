@@ -1,7 +1,8 @@
 """Where rasterize_grid's time goes at 512² (a CUDA diagnostic, not a benchmark table): each CUDA
-activity of one call (fills, the counting launch, the scan, the balanced launch, the large-
-triangle launch) from Warp's activity timing; the whole call against its schedule (pixels per
-chunk, threads, the large-triangle threshold); and floors of the same launch shape: a kernel that
+activity of one call (fills, the counting launch that also draws the smallest triangles, the
+scan, the balanced launch, the large-triangle launch) from Warp's activity timing; the whole
+call against its schedule (the direct-draw and large-triangle thresholds, pixels per chunk,
+threads); and floors of the same launch shape: a kernel that
 only reads each cell's corners, and a device-wide fill of the keys.
 
     PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64] [--baseline MODULE]
@@ -76,14 +77,16 @@ def main() -> None:
             rows.append((f"baseline {args.baseline}", lambda: old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)))
         for name, fn in rows:
             print(f"  {name:<44} {time_it(fn, args.device, 3, 20):8.3f} ms")
-        print(f"  {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
-        for large in (64, 256, 1024)[: 1 if d.is_cpu else 3]:
-            for chunk in (8, 16, 32, 64):
-                for threads in (1 << 18, 1 << 20):
-                    fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads, **call)  # noqa: E731
-                    ms = time_it(fn, args.device, 2, 10)
-                    same = np.array_equal(stage.keys.numpy(), reference)
-                    print(f"  {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
+        for direct in (0, 2, 4, 8, 16, 64)[:: 5 if d.is_cpu else 1]:
+            for large in (64, 256)[: 1 if d.is_cpu else 2]:
+                for chunk in (8, 16, 32)[: 1 if d.is_cpu else 3]:
+                    for threads in (1 << 18, 1 << 20)[: 1 if d.is_cpu else 2]:
+                        fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
+                                                           pixel_chunk=chunk, pixel_threads=threads, **call)
+                        ms = time_it(fn, args.device, 2, 10)
+                        same = np.array_equal(stage.keys.numpy(), reference)
+                        print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
 
 
 if __name__ == "__main__":

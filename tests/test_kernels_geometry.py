@@ -182,7 +182,7 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
     hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
     ws = raster.make_raster_workspace(screen.shape, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=1 << 16, workspace=ws, device=device, out_hits=hits).numpy()
+    keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=0, large_pixels=1 << 16, workspace=ws, device=device, out_hits=hits).numpy()
     items = ws.cell_items.numpy()
     assert (items & 3).any() and int(ws.large_count.numpy()[0]) > 0  # both passes drew
     assert (items >> 4).max() > 1000  # a triangle-0 box of over 1,000 pixels in the balanced pass
@@ -190,6 +190,13 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
     assert (ref_hits > 0).mean() > 0.3
+    # the same triangles drawn by the counting pass, as far as the int32 bound lets it
+    direct_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
+    direct = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=1 << 16, large_pixels=1 << 16, workspace=ws,
+                                   device=device, out_hits=direct_hits).numpy()
+    assert not (ws.cell_items.numpy() & 3).any()  # nothing was left to the balanced pass
+    np.testing.assert_array_equal(direct, keys)
+    np.testing.assert_array_equal(direct_hits.numpy(), ref_hits)
 
 
 def test_resolve_matches_reference(device, rng):
@@ -272,7 +279,7 @@ def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, t
     runs = []
     for schedule in ((1 << 40, 1), (chunk, threads)):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=1 << 20, workspace=ws, pixel_chunk=schedule[0],
+        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=0, large_pixels=1 << 20, workspace=ws, pixel_chunk=schedule[0],
                                      pixel_threads=schedule[1], device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy()))
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
@@ -281,6 +288,35 @@ def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, t
     assert per_cell.max() > 20 and (per_cell == 0).mean() > 0.05  # uneven cells, some empty
     assert int(ws.cell_ends.numpy()[-1]) > 10 * chunk
     winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(runs[1][1], ref_hits)
+
+
+@pytest.mark.parametrize("direct_pixels", [1, 4, 1 << 20])
+def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng, direct_pixels):
+    """Small triangles drawn at once by the counting thread (up to ``direct_pixels`` box pixels,
+    and all of them below the int32 bound with 2^20) give the keys and hits of the balanced pass
+    drawing every triangle, and the fill rule's hit counts of the brute-force reference."""
+    h, w, size1 = 20, 22, (48, 52)
+    depth = smooth_depth(rng, 3, h, w, 1.0, 1.4)
+    K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
+    K1 = random_intrinsics(rng, 3, *size1, f=(1.0, 4.0), c=(0.45, 0.55))
+    T = random_poses(rng, 3, angle=0.3, trans=0.1)
+    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    ws = raster.make_raster_workspace(screen.shape, device=device)
+    runs, listed = [], []
+    for direct in (0, direct_pixels):
+        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
+                                     device=device, out_hits=hits)
+        runs.append((keys.numpy(), hits.numpy()))
+        listed.append(int(ws.cell_ends.numpy()[-1]))  # box pixels left to the balanced pass
+    np.testing.assert_array_equal(runs[1][0], runs[0][0])
+    np.testing.assert_array_equal(runs[1][1], runs[0][1])
+    assert listed[1] < listed[0]
+    if direct_pixels == 1 << 20:
+        assert listed[1] == 0
+    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
@@ -302,7 +338,8 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     plain = raster.rasterize_grid(screen, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
     ws = raster.make_raster_workspace(screen.shape, large_capacity=capacity, device=device)
     split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    split = raster.rasterize_grid(screen, cells, size1=(h, w), large_pixels=large_pixels, workspace=ws, device=device, out_hits=split_hits)
+    split = raster.rasterize_grid(screen, cells, size1=(h, w), direct_pixels=0, large_pixels=large_pixels, workspace=ws,
+                                  device=device, out_hits=split_hits)
     np.testing.assert_array_equal(split.numpy(), plain.numpy())
     np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())
     queued = int(ws.large_count.numpy()[0])

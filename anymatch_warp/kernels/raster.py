@@ -19,11 +19,13 @@ floats order like their bits, and the triangle id breaks ties, so the result is 
 whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
 in its own thread lets the lanes of a warp walk different triangles, rows and pixels, so the warp
-runs their paths one after another. Instead, one thread per cell counts its triangles' box
-pixels, a prefix sum lays every box pixel of the batch out as one list, and a balanced launch
-tests that list in a flat loop, one pixel per lane per iteration, in int32 for triangles whose
-corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives
-each one many threads, and those threads test only the rows' spans.
+runs their paths one after another. Instead, one thread per cell sets up its two triangles and
+draws at once those whose box has a few pixels (``direct_pixels``: a loop that short keeps the
+lanes together, and the set-up is not made twice); it counts the box pixels of the others, a
+prefix sum lays those pixels out as one list, and a balanced launch tests that list in a flat
+loop, one pixel per lane per iteration. Both test in int32 for triangles whose corners span less
+than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many
+threads, and those threads test only the rows' spans.
 """
 
 from __future__ import annotations
@@ -525,22 +527,39 @@ def next_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> i
     return first_end_above(ends, a, wp.min(b, n), item)
 
 
+@wp.func
+def draw_box_pixels(
+    t: TriangleSetup, view: int, count_hits: int, out_keys: wp.array3d(dtype=wp.uint64), out_hits: wp.array3d(dtype=wp.int32)
+):
+    """Test every pixel of a small triangle's box (one that ``fits_pixel_pass``) in int32."""
+    p = pixel_setup(t)
+    for py in range(t.y0, t.y1 + 1):
+        for px in range(t.x0, t.x1 + 1):
+            if covers_pixel(p, px, py):
+                offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+
+
 @wp.kernel
 def count_cell_pixels_kernel(
     screen: wp.array3d(dtype=wp.vec3),
     cell_keep: wp.array3d(dtype=wp.uint8),
     near: float,
-    height1: int,
-    width1: int,
+    count_hits: int,
+    direct_pixels: int,
     large_pixels: int,
     out_cell_pixels: wp.array(dtype=wp.int64),
     out_cell_items: wp.array3d(dtype=wp.int32),
     out_large: wp.array(dtype=wp.vec4i),
     out_large_count: wp.array(dtype=wp.int32),
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # Pass 1, one thread per cell: how many box pixels its triangles give the balanced pass (bit
-    # k of ``out_cell_items``: triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box exceeds
-    # ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
+    # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels (most of
+    # them, for a mesh of pixels seen from a similar distance) is drawn here, with the set-up
+    # this pass makes anyway and a loop short enough to keep the lanes of a warp together. The
+    # others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
+    # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
+    # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
     # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
     view, i, j = wp.tid()
     cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
@@ -560,10 +579,12 @@ def count_cell_pixels_kernel(
             if k == 1:
                 a = p01
                 b = p11
-            t = setup_grid_triangle(a, b, p10, cell_keep, near, width, height1, width1, view, i, j, k)
+            t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
             if t.valid != 0:
                 pixels = box_pixels(t)
-                if pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
+                if pixels <= wp.int64(direct_pixels) and fits_pixel_pass(t):
+                    draw_box_pixels(t, view, count_hits, out_keys, out_hits)
+                elif pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
                     if k == 0:
                         items = items | (int(pixels) << 4)
                     n += pixels
@@ -844,6 +865,7 @@ class RasterWorkspace:
 
 
 DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
+DIRECT_PIXELS = 4  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
 PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
 PIXEL_THREADS = 1 << 18  # threads of the balanced pass, striding over the chunks (CUDA)
 
@@ -875,6 +897,7 @@ def rasterize_grid(
     *,
     size1: tuple[int, int],
     near: float = 1e-3,
+    direct_pixels: int | None = None,
     large_pixels: int = 64,
     workspace: RasterWorkspace | None = None,
     pixel_chunk: int | None = None,
@@ -885,8 +908,9 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    Four launches and a scan, with no host synchronisation: one thread per cell counts the box
-    pixels of its two triangles; a prefix sum lays all those pixels out as one list; a balanced
+    Four launches and a scan, with no host synchronisation: one thread per cell sets up its two
+    triangles, draws those whose box has at most ``direct_pixels`` pixels (in int32) and counts
+    the box pixels of the others; a prefix sum lays all those pixels out as one list; a balanced
     launch tests them in equal chunks per thread, one pixel per iteration, in int32. Triangles
     whose box exceeds ``large_pixels`` or whose corners span ``SMALL_EXTENT_PX`` or more
     (surfaces magnified near the camera can span the whole view) are queued instead for a launch
@@ -899,11 +923,16 @@ def rasterize_grid(
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
+        direct_pixels: bounding-box size (pixels) up to which the counting thread draws a
+            triangle itself (0: none, the balanced pass draws them; default ``DIRECT_PIXELS`` on
+            CUDA, where a longer loop would let the lanes drift apart, and ``large_pixels`` on
+            the CPU, which gains nothing from the balance and saves the second set-up).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
             (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
-            chunk). They change the speed only, never the result.
+            chunk). They, ``direct_pixels``, ``large_pixels`` and the workspace's queue
+            capacity change the speed only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -917,6 +946,10 @@ def rasterize_grid(
     if not isinstance(large_pixels, (int, np.integer)) or large_pixels < 1:
         raise InvalidValueError("large_pixels", f"must be a positive integer, got {large_pixels!r}")
     device = same_device({"screen": screen}, device)
+    if direct_pixels is None:
+        direct_pixels = int(large_pixels) if device.is_cpu else DIRECT_PIXELS
+    if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
+        raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
     sizes: dict[str, int] = {}
     s, m = _screen_and_mask(screen, cell_keep, device, sizes)
     h1, w1 = (int(v) for v in size1)
@@ -943,8 +976,8 @@ def rasterize_grid(
     wp.launch(
         count_cell_pixels_kernel,
         dim=tuple(m.shape),
-        inputs=[s, m, float(near), h1, w1, int(large_pixels)],
-        outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count],
+        inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+        outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count, out, hits],
         device=device,
     )
     wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
