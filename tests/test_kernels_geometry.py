@@ -291,11 +291,12 @@ def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, t
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
-@pytest.mark.parametrize("direct_pixels", [1, 4, 1 << 20])
-def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng, direct_pixels):
+@pytest.mark.parametrize("direct_pixels, max_registers", [(1, None), (4, None), (1 << 20, None), (4, 64)])
+def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng, direct_pixels, max_registers):
     """Small triangles drawn at once by the counting thread (up to ``direct_pixels`` box pixels,
     and all of them below the int32 bound with 2^20) give the keys and hits of the balanced pass
-    drawing every triangle, and the fill rule's hit counts of the brute-force reference."""
+    drawing every triangle, and the fill rule's hit counts of the brute-force reference; so do
+    the register-capped kernels (modules of their own, compiled with the same options)."""
     h, w, size1 = 20, 22, (48, 52)
     depth = smooth_depth(rng, 3, h, w, 1.0, 1.4)
     K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
@@ -308,7 +309,7 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
     for direct in (0, direct_pixels):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
         keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
-                                     device=device, out_hits=hits)
+                                     max_registers=max_registers if direct else None, device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy()))
         listed.append(int(ws.cell_ends.numpy()[-1]))  # box pixels left to the balanced pass
     np.testing.assert_array_equal(runs[1][0], runs[0][0])

@@ -30,6 +30,7 @@ threads, and those threads test only the rows' spans.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -539,139 +540,176 @@ def draw_box_pixels(
                 offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
 
 
-@wp.kernel
-def count_cell_pixels_kernel(
-    screen: wp.array3d(dtype=wp.vec3),
-    cell_keep: wp.array3d(dtype=wp.uint8),
-    near: float,
-    count_hits: int,
-    direct_pixels: int,
-    large_pixels: int,
-    out_cell_pixels: wp.array(dtype=wp.int64),
-    out_cell_items: wp.array3d(dtype=wp.int32),
-    out_large: wp.array(dtype=wp.vec4i),
-    out_large_count: wp.array(dtype=wp.int32),
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
-):
-    # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels (most of
-    # them, for a mesh of pixels seen from a similar distance) is drawn here, with the set-up
-    # this pass makes anyway and a loop short enough to keep the lanes of a warp together. The
-    # others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
-    # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
-    # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
-    # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
-    view, i, j = wp.tid()
-    cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
-    n = wp.int64(0)
-    items = int(0)
-    if cell_keep[view, i, j] != wp.uint8(0):
-        p00 = screen[view, i, j]
-        p01 = screen[view, i, j + 1]
-        p10 = screen[view, i + 1, j]
-        p11 = screen[view, i + 1, j + 1]
-        width = screen.shape[2]
-        for k in range(2):
-            # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
-            # k = 1: p01, p11, p10
-            a = p00
-            b = p01
-            if k == 1:
-                a = p01
-                b = p11
-            t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-            if t.valid != 0:
-                pixels = box_pixels(t)
-                if pixels <= wp.int64(direct_pixels) and fits_pixel_pass(t):
-                    draw_box_pixels(t, view, count_hits, out_keys, out_hits)
-                elif pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
-                    if k == 0:
-                        items = items | (int(pixels) << 4)
-                    n += pixels
-                    items = items | (1 << k)
-                else:
-                    queued = False
-                    if out_large.shape[0] > 0:
-                        slot = wp.atomic_add(out_large_count, 0, 1)
-                        if slot < out_large.shape[0]:
-                            out_large[slot] = wp.vec4i(view, i, j, k)
-                            queued = True
-                    if not queued:
-                        items = items | (4 << k)  # the queue is full: drawn by rasterize_overflow_kernel
-    out_cell_pixels[cell] = n
-    out_cell_items[view, i, j] = items
+def _kernel_options(module: Any, max_registers: int | None) -> dict:
+    """wp.kernel options of a pass's kernel: in this module, or (``module="unique"``, for a CUDA
+    register cap) in a module of its own with this module's options."""
+    options: dict[str, Any] = {"enable_backward": False}
+    if module == "unique":
+        options["module_options"] = {"enable_backward": False, "fuse_fp": False}
+    if max_registers is not None:
+        options["cuda_max_registers"] = int(max_registers)
+    return options
 
 
-@wp.kernel
-def rasterize_box_pixels_kernel(
-    screen: wp.array3d(dtype=wp.vec3),
-    cell_keep: wp.array3d(dtype=wp.uint8),
-    near: float,
-    count_hits: int,
-    chunk: wp.int64,
-    n_threads: int,
-    cell_items: wp.array3d(dtype=wp.int32),
-    cell_ends: wp.array(dtype=wp.int64),
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
-):
-    # Pass 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
-    # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels of it, found
-    # by one binary search. The loop is flat, one pixel per iteration, so the lanes of a warp stay
-    # in step: they all test a pixel each iteration, and only those whose triangle ran out set up
-    # the next one (a loop nest of cells, triangles and rows would let the lanes drift apart and
-    # the warp run their paths one after another).
-    tid = wp.tid()
-    n_cells = cell_ends.shape[0]
-    total = cell_ends[n_cells - 1]
-    per_view = cell_keep.shape[1] * cell_keep.shape[2]
-    cols = cell_keep.shape[2]
-    height1 = out_keys.shape[1]
-    width1 = out_keys.shape[2]
-    p = PixelSetup()
-    view = int(0)
-    px = int(0)
-    py = int(0)
-    q = wp.int64(tid)
-    while q * chunk < total:
-        item = q * chunk
-        last = wp.min(item + chunk, total)
-        c = first_end_above(cell_ends, 0, n_cells, item)
-        triangle_end = item  # no triangle yet: set one up at the first pixel
-        while item < last:
-            if item >= triangle_end:  # the triangle holding this pixel: its cell, then k
-                if item >= cell_ends[c]:
-                    c = next_end_above(cell_ends, c + 1, item)
-                begin = wp.int64(0)
-                if c > 0:
-                    begin = cell_ends[c - 1]
-                view = c // per_view
-                rest = c - view * per_view
-                i = rest // cols
-                j = rest - i * cols
-                items = cell_items[view, i, j]
-                offset = item - begin
-                first = wp.int64(items >> 4)  # triangle 0's pixels (0 unless bit 0)
-                k = int(0)
-                if offset >= first:  # the pixel is triangle 1's
-                    k = 1
-                    offset -= first
-                t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
-                pixels = box_pixels(t)
-                p = pixel_setup(t)
-                width = wp.int64(t.x1 - t.x0 + 1)
-                row = offset // width
-                py = t.y0 + int(row)
-                px = t.x0 + int(offset - row * width)
-                triangle_end = item + pixels - offset
-            if covers_pixel(p, px, py):
-                offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
-            item += wp.int64(1)
-            px += 1
-            if px > p.x1:
-                px = p.x0
-                py += 1
-        q += wp.int64(n_threads)
+def _name_variant(fn: Any, name: str, max_registers: int | None) -> None:
+    """Give a factory-made kernel function its own name (Warp keys kernels by qualified name)."""
+    fn.__name__ = fn.__qualname__ = name if max_registers is None else f"{name}_max{max_registers}regs"
+
+
+def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None = None) -> wp.Kernel:
+    """Pass 1's kernel, drawing the smallest triangles (``draw``) or only counting: two kernels
+    rather than one flag, so the counting one keeps its few registers."""
+
+    def count_cell_pixels_kernel(
+        screen: wp.array3d(dtype=wp.vec3),
+        cell_keep: wp.array3d(dtype=wp.uint8),
+        near: float,
+        count_hits: int,
+        direct_pixels: int,
+        large_pixels: int,
+        out_cell_pixels: wp.array(dtype=wp.int64),
+        out_cell_items: wp.array3d(dtype=wp.int32),
+        out_large: wp.array(dtype=wp.vec4i),
+        out_large_count: wp.array(dtype=wp.int32),
+        out_keys: wp.array3d(dtype=wp.uint64),
+        out_hits: wp.array3d(dtype=wp.int32),
+    ):
+        # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels (most of
+        # them, for a mesh of pixels seen from a similar distance) is drawn here, with the set-up
+        # this pass makes anyway and a loop short enough to keep the lanes of a warp together. The
+        # others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
+        # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
+        # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
+        # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
+        view, i, j = wp.tid()
+        cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
+        n = wp.int64(0)
+        items = int(0)
+        if cell_keep[view, i, j] != wp.uint8(0):
+            p00 = screen[view, i, j]
+            p01 = screen[view, i, j + 1]
+            p10 = screen[view, i + 1, j]
+            p11 = screen[view, i + 1, j + 1]
+            width = screen.shape[2]
+            for k in range(2):
+                # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
+                # k = 1: p01, p11, p10
+                a = p00
+                b = p01
+                if k == 1:
+                    a = p01
+                    b = p11
+                t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+                if t.valid != 0:
+                    pixels = box_pixels(t)
+                    draw_now = False
+                    if wp.static(draw):  # the counting kernel has no drawing code at all
+                        draw_now = pixels <= wp.int64(direct_pixels) and fits_pixel_pass(t)
+                    if draw_now:
+                        draw_box_pixels(t, view, count_hits, out_keys, out_hits)
+                    elif pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
+                        if k == 0:
+                            items = items | (int(pixels) << 4)
+                        n += pixels
+                        items = items | (1 << k)
+                    else:
+                        queued = False
+                        if out_large.shape[0] > 0:
+                            slot = wp.atomic_add(out_large_count, 0, 1)
+                            if slot < out_large.shape[0]:
+                                out_large[slot] = wp.vec4i(view, i, j, k)
+                                queued = True
+                        if not queued:
+                            items = items | (4 << k)  # the queue is full: drawn by rasterize_overflow_kernel
+        out_cell_pixels[cell] = n
+        out_cell_items[view, i, j] = items
+
+    _name_variant(count_cell_pixels_kernel, "count_and_draw_cell_pixels_kernel" if draw else "count_cell_pixels_kernel", max_registers)
+    return wp.kernel(count_cell_pixels_kernel, module=module, **_kernel_options(module, max_registers))
+
+
+count_cell_pixels_kernel = _count_cell_pixels(draw=False)
+count_and_draw_cell_pixels_kernel = _count_cell_pixels(draw=True)
+
+
+def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
+    """Pass 2's kernel (a factory, as ``_count_cell_pixels``, for register-capped variants)."""
+
+    def rasterize_box_pixels_kernel(
+        screen: wp.array3d(dtype=wp.vec3),
+        cell_keep: wp.array3d(dtype=wp.uint8),
+        near: float,
+        count_hits: int,
+        chunk: wp.int64,
+        n_threads: int,
+        cell_items: wp.array3d(dtype=wp.int32),
+        cell_ends: wp.array(dtype=wp.int64),
+        out_keys: wp.array3d(dtype=wp.uint64),
+        out_hits: wp.array3d(dtype=wp.int32),
+    ):
+        # Pass 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
+        # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels of it, found
+        # by one binary search. The loop is flat, one pixel per iteration, so the lanes of a warp stay
+        # in step: they all test a pixel each iteration, and only those whose triangle ran out set up
+        # the next one (a loop nest of cells, triangles and rows would let the lanes drift apart and
+        # the warp run their paths one after another).
+        tid = wp.tid()
+        n_cells = cell_ends.shape[0]
+        total = cell_ends[n_cells - 1]
+        per_view = cell_keep.shape[1] * cell_keep.shape[2]
+        cols = cell_keep.shape[2]
+        height1 = out_keys.shape[1]
+        width1 = out_keys.shape[2]
+        p = PixelSetup()
+        view = int(0)
+        px = int(0)
+        py = int(0)
+        q = wp.int64(tid)
+        while q * chunk < total:
+            item = q * chunk
+            last = wp.min(item + chunk, total)
+            c = first_end_above(cell_ends, 0, n_cells, item)
+            triangle_end = item  # no triangle yet: set one up at the first pixel
+            while item < last:
+                if item >= triangle_end:  # the triangle holding this pixel: its cell, then k
+                    if item >= cell_ends[c]:
+                        c = next_end_above(cell_ends, c + 1, item)
+                    begin = wp.int64(0)
+                    if c > 0:
+                        begin = cell_ends[c - 1]
+                    view = c // per_view
+                    rest = c - view * per_view
+                    i = rest // cols
+                    j = rest - i * cols
+                    items = cell_items[view, i, j]
+                    offset = item - begin
+                    first = wp.int64(items >> 4)  # triangle 0's pixels (0 unless bit 0)
+                    k = int(0)
+                    if offset >= first:  # the pixel is triangle 1's
+                        k = 1
+                        offset -= first
+                    t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
+                    pixels = box_pixels(t)
+                    p = pixel_setup(t)
+                    width = wp.int64(t.x1 - t.x0 + 1)
+                    row = offset // width
+                    py = t.y0 + int(row)
+                    px = t.x0 + int(offset - row * width)
+                    triangle_end = item + pixels - offset
+                if covers_pixel(p, px, py):
+                    offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+                item += wp.int64(1)
+                px += 1
+                if px > p.x1:
+                    px = p.x0
+                    py += 1
+            q += wp.int64(n_threads)
+
+    _name_variant(rasterize_box_pixels_kernel, "rasterize_box_pixels_kernel", max_registers)
+    return wp.kernel(rasterize_box_pixels_kernel, module=module, **_kernel_options(module, max_registers))
+
+
+rasterize_box_pixels_kernel = _rasterize_box_pixels()
 
 
 @wp.kernel
@@ -864,6 +902,21 @@ class RasterWorkspace:
     large_count: wp.array
 
 
+@functools.lru_cache(maxsize=None)
+def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
+    """A register-capped pass kernel (``which``: "count", "count_and_draw" or "box"), made once."""
+    if which == "box":
+        return _rasterize_box_pixels("unique", max_registers)
+    return _count_cell_pixels(which == "count_and_draw", "unique", max_registers)
+
+
+def _pass_kernels(draw: bool, max_registers: int | None) -> tuple[wp.Kernel, wp.Kernel]:
+    """(pass-1 kernel, pass-2 kernel) for ``rasterize_grid``."""
+    if max_registers is None:
+        return (count_and_draw_cell_pixels_kernel if draw else count_cell_pixels_kernel), rasterize_box_pixels_kernel
+    return _capped_kernel("count_and_draw" if draw else "count", int(max_registers)), _capped_kernel("box", int(max_registers))
+
+
 DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
 DIRECT_PIXELS = 4  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
 PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
@@ -902,6 +955,7 @@ def rasterize_grid(
     workspace: RasterWorkspace | None = None,
     pixel_chunk: int | None = None,
     pixel_threads: int | None = None,
+    max_registers: int | None = None,
     device: Any = None,
     out: wp.array | None = None,
     out_hits: wp.array | None = None,
@@ -931,8 +985,13 @@ def rasterize_grid(
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
             (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
-            chunk). They, ``direct_pixels``, ``large_pixels`` and the workspace's queue
-            capacity change the speed only, never the result.
+            chunk).
+        max_registers: a CUDA register cap (``__maxnreg__``) for the first two passes, whose
+            kernels are then compiled on first use in modules of their own; None: the
+            compiler's choice. Needs a Warp with ``cuda_max_registers`` (1.17 or later).
+
+        The schedule (``direct_pixels``, ``large_pixels``, ``pixel_chunk``, ``pixel_threads``,
+        ``max_registers``, the workspace's queue capacity) changes the speed only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -950,6 +1009,8 @@ def rasterize_grid(
         direct_pixels = int(large_pixels) if device.is_cpu else DIRECT_PIXELS
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
+    if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not 16 <= max_registers <= 255):
+        raise InvalidValueError("max_registers", f"must be None or an integer in [16, 255], got {max_registers!r}")
     sizes: dict[str, int] = {}
     s, m = _screen_and_mask(screen, cell_keep, device, sizes)
     h1, w1 = (int(v) for v in size1)
@@ -973,8 +1034,9 @@ def rasterize_grid(
         raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cell_items.shape))
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
+    count_kernel, box_kernel = _pass_kernels(direct_pixels > 0, max_registers)
     wp.launch(
-        count_cell_pixels_kernel,
+        count_kernel,
         dim=tuple(m.shape),
         inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
         outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count, out, hits],
@@ -989,7 +1051,7 @@ def rasterize_grid(
     chunk = int(pixel_chunk or chunk)
     threads = int(pixel_threads or threads)
     wp.launch(
-        rasterize_box_pixels_kernel,
+        box_kernel,
         dim=threads,
         inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
         outputs=[out, hits],
