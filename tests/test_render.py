@@ -123,6 +123,48 @@ def test_writer_links_files_a_pair_shares_with_an_earlier_one(tmp_path):
     assert ino(e / "events0.npz") == ino(a / "events0.npz")
 
 
+def test_writer_stores_a_shared_file_once_when_pairs_are_written_at_once(tmp_path, monkeypatch):
+    """Pairs of one source written by several threads at the same moment: the threads that come
+    second wait for the first write of a shared file and link it, rather than write a copy."""
+    import threading
+    import time
+
+    from anymatch_warp.pipeline import events as ev
+    from anymatch_warp.pipeline.events import EventStream
+
+    slow_save = ev.save_events
+
+    def save_slowly(*args, **kwargs):
+        time.sleep(0.2)  # long enough for every thread to arrive while it is being written
+        slow_save(*args, **kwargs)
+
+    monkeypatch.setattr(ev, "save_events", save_slowly)
+    rng = np.random.default_rng(6)
+    n = 40
+    stream = EventStream(rng.integers(0, 8, n).astype(np.int32), rng.integers(0, 8, n).astype(np.int32),
+                         np.sort(rng.random(n)), rng.choice([-1, 1], n).astype(np.int8), 8, 8)
+    image0 = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+    w = DatasetWriter(tmp_path)
+    w.open({})
+    start = threading.Barrier(4)
+
+    def write(v):
+        start.wait()
+        w.write_pair({"pair_id": f"p{v}", "kept": True},
+                     PairFiles(images={"image0": image0, "image1": np.full((8, 8, 3), v, np.uint8)}, events=(stream, {"seed": 1})))
+
+    threads = [threading.Thread(target=write, args=(v,)) for v in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    folders = [tmp_path / "pairs" / f"p{v}" for v in range(4)]
+    assert len({(f / "events0.npz").stat().st_ino for f in folders}) == 1
+    assert len({(f / "image0.png").stat().st_ino for f in folders}) == 1
+    assert len({(f / "image1.png").stat().st_ino for f in folders}) == 4
+    assert not w._writing  # every claim released
+
+
 def test_parse_demo():
     assert parse_demo("demo:3") == 3 and parse_demo("photos/") is None
     for bad in ("demo:", "demo:0", "demo:x"):

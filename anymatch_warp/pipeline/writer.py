@@ -158,6 +158,7 @@ class DatasetWriter:
         # source share image0, its IR and event images and its event stream, which are hard-linked
         # rather than written again
         self._written: OrderedDict[bytes, tuple[str, str]] = OrderedDict()
+        self._writing: dict[bytes, threading.Event] = {}  # digests being written by some thread
 
     # ---- run start ------------------------------------------------------------------------
 
@@ -251,10 +252,7 @@ class DatasetWriter:
         tmp.mkdir(parents=True)
         names: dict[str, str] = {}
         for name, image in files.images.items():
-            digest = content_digest("png", image)
-            if not self._link_written(digest, tmp / f"{name}.png"):
-                write_png(tmp / f"{name}.png", image)
-                self._remember_written(digest, pair_id, f"{name}.png")
+            self._write_shared(content_digest("png", image), pair_id, tmp / f"{name}.png", lambda p, a=image: write_png(p, a))
             names[name] = f"{name}.png"
         for name, array in files.arrays.items():
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(array), allow_pickle=False)
@@ -267,9 +265,7 @@ class DatasetWriter:
                 "events", stream.x, stream.y, stream.t, stream.p, np.array([stream.height, stream.width]),
                 to_json({k: v for k, v in params.items() if not isinstance(v, np.ndarray)}, sort_keys=True),
                 *(params[k] for k in sorted(params) if isinstance(params[k], np.ndarray)))
-            if not self._link_written(digest, tmp / "events0.npz"):
-                save_events(tmp / "events0.npz", stream, params)
-                self._remember_written(digest, pair_id, "events0.npz")
+            self._write_shared(digest, pair_id, tmp / "events0.npz", lambda p: save_events(p, stream, params))
             names["events0"] = "events0.npz"
         names["meta"] = "meta.json"
         full = {"pair_id": pair_id, "format_version": FORMAT_VERSION, **{k: v for k, v in row.items() if k != "pair_id"}}
@@ -283,21 +279,34 @@ class DatasetWriter:
             self.finished.add(pair_id)
         return full
 
-    def _remember_written(self, digest: bytes, pair_id: str, file_name: str) -> None:
+    def _write_shared(self, digest: bytes, pair_id: str, path: Path, write) -> None:
+        """``write(path)``, unless a file of the same content (``digest``) was written before, in
+        its pair's temporary or final folder: then a hard link to it. A write of that content in
+        progress on another thread is waited for, so a source's shared files are stored once."""
         with self._lock:
-            self._written[digest] = (pair_id, file_name)
-            self._written.move_to_end(digest)
-            while len(self._written) > self.LINKED_RECENT:
-                self._written.popitem(last=False)
+            earlier, pending = self._written.get(digest), self._writing.get(digest)
+            mine = earlier is None and pending is None
+            if mine:
+                self._writing[digest] = threading.Event()
+        if pending is not None:
+            pending.wait()
+            with self._lock:
+                earlier = self._written.get(digest)
+        try:
+            if not mine and earlier is not None and self._link(earlier, path):
+                return
+            write(path)  # first of its content, or its earlier file is gone, or links fail here
+            with self._lock:
+                self._written[digest] = (pair_id, path.name)
+                self._written.move_to_end(digest)
+                while len(self._written) > self.LINKED_RECENT:
+                    self._written.popitem(last=False)
+        finally:
+            if mine:
+                with self._lock:
+                    self._writing.pop(digest).set()
 
-    def _link_written(self, digest: bytes, path: Path) -> bool:
-        """Hard-link ``path`` to a complete file of the same content written earlier, in its pair's
-        temporary or final folder; False if there is none (or it is gone, or the file system has
-        no hard links): then the caller writes the file."""
-        with self._lock:
-            earlier = self._written.get(digest)
-        if earlier is None:
-            return False
+    def _link(self, earlier: tuple[str, str], path: Path) -> bool:
         pair_id, file_name = earlier
         for parent in (TMP_DIR, PAIRS_DIR, REJECTED_DIR):  # in that order: the folder is renamed once
             try:
