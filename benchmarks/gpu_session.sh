@@ -25,7 +25,7 @@ if [ "$what" = quick ]; then
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
   # the rasteriser's launches, against an older raster.py copied to benchmarks/_baseline_raster.py if present
   base=""; [ -f benchmarks/_baseline_raster.py ] && base="--baseline _baseline_raster"
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 90 python benchmarks/probe_raster.py --views 64 16 $base 2>&1 | tee "$out/probe.txt" | head -70
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 $base 2>&1 | tee "$out/probe.txt" | head -70
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then

@@ -87,9 +87,10 @@ def main() -> None:
                         ms = time_it(fn, args.device, 2, 10)
                         same = np.array_equal(stage.keys.numpy(), reference)
                         print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
-        if d.is_cpu:
+        if d.is_cpu or b != args.views[0]:
             continue
-        # a register cap on the first two passes (25% occupancy at ~100 registers), defaults otherwise
+        # a register cap on the first two passes (25% occupancy at ~100 registers), defaults
+        # otherwise; for the first batch size only (each cap compiles two modules)
         print(f"  {'direct_pixels':>13} {'max_registers':>13} {'ms':>8}  keys")
         for direct in (0, 4, 8):
             for regs in (None, 64, 80):  # 2, 4 and 3 blocks of 256 threads per SM
