@@ -263,18 +263,23 @@ def test_cpu_and_cuda_results_are_bit_identical():
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("chunk, threads", [(1, 1), (3, 5), (16, 64), (7, 1 << 12)])
-def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, threads):
-    """Chunks that start and end inside a triangle, inside a cell or past the list's end, and
-    threads striding over several chunks (or idle), give the keys and hits of one thread walking
-    the whole list, on a scene with 1 to ~100-pixel triangles and no queue."""
+def _scene_of_uneven_triangles(rng, device):
+    """3 views of a 20×22 grid into 48×52, zoomed 1–4×: triangles of 1 to ~100 box pixels."""
     h, w, size1 = 20, 22, (48, 52)
     depth = smooth_depth(rng, 3, h, w, 1.0, 1.4)
     K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
     K1 = random_intrinsics(rng, 3, *size1, f=(1.0, 4.0), c=(0.45, 0.55))
     T = random_poses(rng, 3, angle=0.3, trans=0.1)
     screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
-    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    return screen, geometry.cull_depth_edges(depth, rtol=0.5, device=device), size1
+
+
+@pytest.mark.parametrize("chunk, threads", [(1, 1), (3, 5), (16, 64), (7, 1 << 12)])
+def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, threads):
+    """Chunks that start and end inside a triangle, inside a cell or past the list's end, and
+    threads striding over several chunks (or idle), give the keys and hits of one thread walking
+    the whole list, on a scene with 1 to ~100-pixel triangles and no queue."""
+    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
     runs = []
     for schedule in ((1 << 40, 1), (chunk, threads)):
@@ -297,13 +302,7 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
     and all of them below the int32 bound with 2^20) give the keys and hits of the balanced pass
     drawing every triangle, and the fill rule's hit counts of the brute-force reference; so do
     the register-capped kernels (modules of their own, compiled with the same options)."""
-    h, w, size1 = 20, 22, (48, 52)
-    depth = smooth_depth(rng, 3, h, w, 1.0, 1.4)
-    K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
-    K1 = random_intrinsics(rng, 3, *size1, f=(1.0, 4.0), c=(0.45, 0.55))
-    T = random_poses(rng, 3, angle=0.3, trans=0.1)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
-    cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
+    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(screen.shape, device=device)
     runs, listed = [], []
     for direct in (0, direct_pixels):
