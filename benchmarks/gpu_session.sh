@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_session.sh [tests|bench|all|quick]   (all: about 3 minutes on an H100; quick: about 3:
 #   the Warp-kernel tests, the CPU/CUDA bit check, 512² geometry, the event benchmark, the
 #   rasteriser probe and the render job)
+#   bash benchmarks/gpu_session.sh raster   (about a minute: the rasteriser probe at B = 64, the
+#   stage per kernel, the CPU/CUDA check of the stage)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, see docs/PERFORMANCE.md; the render
 #   job against the number of Ray workers on the GPU, with its utilisation)
 set -uo pipefail
@@ -27,6 +29,14 @@ if [ "$what" = quick ]; then
   base=""; [ -f benchmarks/_baseline_raster.py ] && base="--baseline _baseline_raster"
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 $base 2>&1 | tee "$out/probe.txt" | head -70
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
+fi
+if [ "$what" = raster ]; then
+  # the shortest lease worth having (about a minute): the rasteriser's A/B and sweep at B = 64,
+  # the stage per kernel, and the CPU/CUDA bit check of the stage
+  base=""; [ -f benchmarks/_baseline_raster.py ] && base="--baseline _baseline_raster"
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py --views 64 $base 2>&1 | tee "$out/probe.txt" | head -60
+  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
+  timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log

@@ -10,6 +10,7 @@
 #        cp .device/warp/p1/part_00 .device/clang/warp-clang.so.xz /tmp/
 #   2. carry [".device/warp/p2", "benchmarks/_baseline_raster.py"] (ignored files travel only when carried):
 #        bash .device/warp/p2/install.sh && export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh quick
+#      (or `raster`, about a minute, when little device time is left)
 set -euo pipefail
 root=$(git rev-parse --show-toplevel)
 cd "$root"
