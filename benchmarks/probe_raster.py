@@ -75,8 +75,11 @@ def main() -> None:
             print(f"  baseline: keys identical {np.array_equal(base, reference)}, same triangle everywhere "
                   f"{np.array_equal(base & 0xFFFFFFFF, reference & 0xFFFFFFFF)}, depth max rel diff {rel.max(initial=0):.2e}")
             rows.append((f"baseline {args.baseline}", lambda: old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)))
+        timed = {}
         for name, fn in rows:
-            print(f"  {name:<44} {time_it(fn, args.device, 3, 20):8.3f} ms")
+            timed[name] = time_it(fn, args.device, 3, 20)
+            print(f"  {name:<44} {timed[name]:8.3f} ms")
+        swept = []  # (ms, schedule) of every configuration whose keys were identical
         print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
         for direct in (0, 2, 4, 8, 16, 64)[:: 5 if d.is_cpu else 1]:
             for large in (64, 256)[: 1 if d.is_cpu else 2]:
@@ -87,17 +90,24 @@ def main() -> None:
                         ms = time_it(fn, args.device, 2, 10)
                         same = np.array_equal(stage.keys.numpy(), reference)
                         print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
-        if d.is_cpu or b != args.views[0]:
-            continue
-        # a register cap on the first two passes (25% occupancy at ~100 registers), defaults
-        # otherwise; for the first batch size only (each cap compiles two modules)
-        print(f"  {'direct_pixels':>13} {'max_registers':>13} {'ms':>8}  keys")
-        for direct in (0, 4, 8):
-            for regs in (None, 64, 80):  # 2, 4 and 3 blocks of 256 threads per SM
-                fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, max_registers=regs, **call)  # noqa: E731
-                ms = time_it(fn, args.device, 2, 10)
-                same = np.array_equal(stage.keys.numpy(), reference)
-                print(f"  {direct:>13} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+                        if same:
+                            swept.append((ms, dict(direct_pixels=direct, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads)))
+        if not d.is_cpu and b == args.views[0]:
+            # a register cap on the first two passes (25% occupancy at ~100 registers), defaults
+            # otherwise; for the first batch size only (each cap compiles two modules)
+            print(f"  {'direct_pixels':>13} {'max_registers':>13} {'ms':>8}  keys")
+            for direct in (0, 4, 8):
+                for regs in (None, 64, 80):  # 2, 4 and 3 blocks of 256 threads per SM
+                    fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, max_registers=regs, **call)  # noqa: E731
+                    ms = time_it(fn, args.device, 2, 10)
+                    same = np.array_equal(stage.keys.numpy(), reference)
+                    print(f"  {direct:>13} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+                    if same:
+                        swept.append((ms, dict(direct_pixels=direct, max_registers=regs)))
+        if swept:
+            ms, best = min(swept, key=lambda r: r[0])
+            options = ", ".join(f"{k}={v}" for k, v in best.items())
+            print(f"  fastest with identical keys: {options}: {ms:.3f} ms (defaults {timed['rasterize_grid, defaults']:.3f} ms)")
 
 
 if __name__ == "__main__":
