@@ -46,16 +46,14 @@ def timed_file_writes(table: dict):
             return out
         return timed
 
-    saved = writer.write_png, writer.np.save, events.save_events
+    saved = writer.write_png, np.save, events.save_events
     writer.write_png = wrap(writer.write_png, lambda p: p.name)
-    writer.np = type("numpy_with_timed_save", (), {"save": staticmethod(wrap(np.save, lambda p: p.name)),
-                                                   "__getattr__": lambda self, k: getattr(np, k)})()
+    np.save = wrap(np.save, lambda p: p.name)  # the writer calls np.save; nothing else saves npy in a render
     events.save_events = wrap(events.save_events, lambda p: p.name)
     try:
         yield table
     finally:
-        writer.write_png, events.save_events = saved[0], saved[2]
-        writer.np = np
+        writer.write_png, np.save, events.save_events = saved
 
 
 def disk_bytes(root: Path) -> tuple[int, int]:

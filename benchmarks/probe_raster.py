@@ -67,7 +67,7 @@ def main() -> None:
             old_keys = wp.empty_like(stage.keys)
             old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)
             # the depth formula changed since some baselines (one inverse-depth plane): compare the
-            # triangle at each pixel exactly and the depth within a few float32 ulps
+            # triangle at each pixel exactly and the depth as a relative difference
             base = old_keys.numpy()
             covered = reference != raster.EMPTY_KEY
             z_new, z_old = (np.uint32(reference >> 32).view(np.float32), np.uint32(base >> 32).view(np.float32))
@@ -80,8 +80,8 @@ def main() -> None:
             timed[name] = time_it(fn, args.device, 3, 20)
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, schedule) of every configuration whose keys were identical
-        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  keys")
-        for direct in (0, 2, 4, 8, 16, 64)[:: 5 if d.is_cpu else 1]:
+        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  {'listed':>11}  keys")
+        for direct in (0, 4, 64) if d.is_cpu else (0, 2, 4, 8, 16, 64):
             for large in (64, 256)[: 1 if d.is_cpu else 2]:
                 for chunk in (8, 16, 32)[: 1 if d.is_cpu else 3]:
                     for threads in (1 << 18, 1 << 20)[: 1 if d.is_cpu else 2]:
@@ -89,7 +89,9 @@ def main() -> None:
                                                            pixel_chunk=chunk, pixel_threads=threads, **call)
                         ms = time_it(fn, args.device, 2, 10)
                         same = np.array_equal(stage.keys.numpy(), reference)
-                        print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+                        listed = int(ws.cell_ends.numpy()[-1])  # box pixels left to the balanced pass
+                        print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {listed:>11,}  "
+                              f"{'identical' if same else 'DIFFER'}")
                         if same:
                             swept.append((ms, dict(direct_pixels=direct, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads)))
         if not d.is_cpu and b == args.views[0]:
