@@ -8,7 +8,8 @@
 #   bash benchmarks/gpu_session.sh raster   (about a minute: the rasteriser probe at B = 64, the
 #   stage per kernel, the CPU/CUDA check of the stage)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, see docs/PERFORMANCE.md; the render
-#   job against the number of Ray workers on the GPU, with its utilisation)
+#   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
+#   second sequence, a fresh Ray per worker count)
 set -uo pipefail
 what=${1:-all}
 out=${OUT:-/tmp/out}; mkdir -p "$out"
@@ -52,12 +53,15 @@ fi
 if [ "$what" = scale ]; then
   if ! python -c "import ray" 2>/dev/null; then
     mkdir -p /tmp/site && xz -dc .device/ray/ray-site.tar.xz | tar -x -C /tmp/site
-    python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2
+    # any wheels staged beside the tarball (none by default: the tarball holds Ray and its deps)
+    if ls .device/ray/*.whl >/dev/null 2>&1; then
+      python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2
+    fi
   fi
   # one Ray for all worker counts (as a long-lived cluster runs job after job), then a fresh Ray each
   timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
     --threads 4 --workers-list 1 2 4 2>&1 | tee "$out/scale.txt" | tail -16
-  timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
+  [ "${SCALE_FRESH:-1}" = 1 ] && timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \
     --threads 4 --workers-list 1 2 4 --no-local --fresh-ray 2>&1 | tee "$out/scale_fresh.txt" | tail -8
   grep -h -A24 SIGSEGV /tmp/ray/session_*/logs/worker-*.err 2>/dev/null | grep -A16 "^Stack" | head -40 | tee "$out/crashes.txt"
 fi
