@@ -79,12 +79,15 @@ def test_one_and_two_workers_write_the_local_executors_files(local_ray, referenc
 
 
 @needs_ray
-def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, tmp_path, workers):
+    """With one worker, chunks still wait in the queue when it dies, and the requeued chunk is
+    sent to it while it restarts: all must be done by the restarted worker, none fail."""
     from anymatch_warp.pipeline.ray_executor import RayExecutor
 
     out = tmp_path / "kill"
     config = RenderConfig(size=48, pairs_per_image=2, eta=0.0, workers=1, batch_size=1, modalities=("ir", "depth", "event"),
-                          executor="ray", ray_workers=2)
+                          executor="ray", ray_workers=workers)
     renderer = Renderer(f"demo:{N_DEMO}", out, config)
     job = renderer.start()
     killed = []
