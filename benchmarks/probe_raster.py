@@ -81,8 +81,8 @@ def main() -> None:
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, schedule) of every configuration whose keys were identical
         print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  {'listed':>11}  keys")
-        for direct in (0, 4, 64) if d.is_cpu else (0, 2, 4, 8, 16, 64):
-            for large in (64, 256)[: 1 if d.is_cpu else 2]:
+        for direct in (0, 4, 64) if d.is_cpu else (0, 4, 16):
+            for large in (64,) if d.is_cpu else (128, 256, 512, 1024):
                 for chunk in (8, 16, 32)[: 1 if d.is_cpu else 3]:
                     for threads in (1 << 18, 1 << 20)[: 1 if d.is_cpu else 2]:
                         fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
@@ -95,11 +95,12 @@ def main() -> None:
                         if same:
                             swept.append((ms, dict(direct_pixels=direct, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads)))
         if not d.is_cpu and b == args.views[0]:
-            # a register cap on the first two passes (25% occupancy at ~100 registers), defaults
-            # otherwise; for the first batch size only (each cap compiles two modules)
+            # the register cap of the first two passes (0: the compiler's choice, ~100 registers
+            # and 25% occupancy), defaults otherwise; for the first batch size only (each cap
+            # compiles two modules)
             print(f"  {'direct_pixels':>13} {'max_registers':>13} {'ms':>8}  keys")
-            for direct in (0, 4, 8):
-                for regs in (None, 64, 80):  # 2, 4 and 3 blocks of 256 threads per SM
+            for direct in (0, 4):
+                for regs in (0, 64, 72, 80, 96):  # 2, 4, 3, 3 and 2 blocks of 256 threads per SM
                     fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, max_registers=regs, **call)  # noqa: E731
                     ms = time_it(fn, args.device, 2, 10)
                     same = np.array_equal(stage.keys.numpy(), reference)

@@ -20,10 +20,9 @@ whoever draws which pixel, as long as every pass computes a pixel's key alike (o
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
 in its own thread lets the lanes of a warp walk different triangles, rows and pixels, so the warp
 runs their paths one after another. Instead, one thread per cell sets up its two triangles and
-draws at once those whose box has a few pixels (``direct_pixels``: a loop that short keeps the
-lanes together, and the set-up is not made twice); it counts the box pixels of the others, a
-prefix sum lays those pixels out as one list, and a balanced launch tests that list in a flat
-loop, one pixel per lane per iteration. Both test in int32 for triangles whose corners span less
+counts their box pixels (it can also draw at once those whose box has a few pixels,
+``direct_pixels``; on an H100 that was slower), a prefix sum lays those pixels out as one list,
+and a balanced launch tests that list in a flat loop, one pixel per lane per iteration. Both test in int32 for triangles whose corners span less
 than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many
 threads, and those threads test only the rows' spans.
 """
@@ -31,6 +30,7 @@ threads, and those threads test only the rows' spans.
 from __future__ import annotations
 
 import functools
+import inspect
 from dataclasses import dataclass
 from typing import Any
 
@@ -748,19 +748,30 @@ def rasterize_overflow_kernel(
     near: float,
     count_hits: int,
     cell_items: wp.array3d(dtype=wp.int32),
+    large_count: wp.array(dtype=wp.int32),
+    capacity: int,
+    n_threads: int,
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # The triangles the queue had no room for (bits 2, 3 of cell_items), each drawn by its
-    # cell's thread with the rows' spans; a cell without any leaves at once.
-    view, i, j = wp.tid()
-    mask = (cell_items[view, i, j] >> 2) & 3
-    if mask == 0:
+    # The triangles the queue had no room for (bits 2, 3 of cell_items), drawn with the rows'
+    # spans by a fixed grid of threads striding over the cells. When the queue took them all
+    # (large_count counts every try), the threads leave before reading a cell: a launch over
+    # every cell cost 0.24 ms at B = 64, 512² on an H100 to find nothing.
+    if capacity > 0 and large_count[0] <= capacity:
         return
-    for k in range(2):
-        if ((mask >> k) & 1) != 0:
-            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-            draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
+    rows = cell_items.shape[1]
+    cols = cell_items.shape[2]
+    per_view = rows * cols
+    for cell in range(wp.tid(), cell_items.shape[0] * per_view, n_threads):
+        view = cell // per_view
+        i = (cell - view * per_view) // cols
+        j = cell - view * per_view - i * cols
+        mask = (cell_items[view, i, j] >> 2) & 3
+        for k in range(2):
+            if ((mask >> k) & 1) != 0:
+                t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+                draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
 
 
 @wp.func
@@ -902,6 +913,9 @@ class RasterWorkspace:
     large_count: wp.array
 
 
+_CAN_CAP_REGISTERS = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
+
+
 @functools.lru_cache(maxsize=None)
 def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
     """A register-capped pass kernel (``which``: "count", "count_and_draw" or "box"), made once."""
@@ -918,9 +932,16 @@ def _pass_kernels(draw: bool, max_registers: int | None) -> tuple[wp.Kernel, wp.
 
 
 DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
-DIRECT_PIXELS = 4  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
+# The CUDA schedule's defaults: the fastest of probe_raster.py's sweep at B = 64, 512² on an H100
+# (docs/PERFORMANCE.md, 2026-12-15). The counting thread drawing small triangles itself was slower
+# there at every size tried (2 to 8 box pixels); a cap of 80 registers gives the balanced pass 3
+# blocks of 256 threads per SM instead of 2.
+LARGE_PIXELS = 256  # triangles with a larger bounding box go to the large-triangle queue
+DIRECT_PIXELS = 0  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
 PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
-PIXEL_THREADS = 1 << 18  # threads of the balanced pass, striding over the chunks (CUDA)
+PIXEL_THREADS = 1 << 20  # threads of the balanced pass, striding over the chunks (CUDA)
+PASS_MAX_REGISTERS = 80  # (CUDA) register cap of the first two passes, where Warp can set one
+OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
 
 
 def make_raster_workspace(
@@ -951,7 +972,7 @@ def rasterize_grid(
     size1: tuple[int, int],
     near: float = 1e-3,
     direct_pixels: int | None = None,
-    large_pixels: int = 64,
+    large_pixels: int = LARGE_PIXELS,
     workspace: RasterWorkspace | None = None,
     pixel_chunk: int | None = None,
     pixel_threads: int | None = None,
@@ -969,8 +990,9 @@ def rasterize_grid(
     whose box exceeds ``large_pixels`` or whose corners span ``SMALL_EXTENT_PX`` or more
     (surfaces magnified near the camera can span the whole view) are queued instead for a launch
     with ``RASTER_LANES`` threads each, which test only the rows' spans; those the queue has no
-    room for are drawn by their cell's thread in a last launch. The result does not depend on
-    who draws what (an atomic min on keys that every pass computes alike), bit for bit.
+    room for are drawn in a last launch, which leaves at once when there are none. The result
+    does not depend on who draws what (an atomic min on keys that every pass computes alike),
+    bit for bit.
 
     Args:
         screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
@@ -987,8 +1009,10 @@ def rasterize_grid(
             (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
             chunk).
         max_registers: a CUDA register cap (``__maxnreg__``) for the first two passes, whose
-            kernels are then compiled on first use in modules of their own; None: the
-            compiler's choice. Needs a Warp with ``cuda_max_registers`` (1.17 or later).
+            kernels are then compiled on first use in modules of their own; 0: the compiler's
+            choice; None: ``PASS_MAX_REGISTERS`` on CUDA where Warp can set a cap
+            (``cuda_max_registers``, Warp 1.17 or later), else the compiler's choice. The CPU
+            ignores it.
 
         The schedule (``direct_pixels``, ``large_pixels``, ``pixel_chunk``, ``pixel_threads``,
         ``max_registers``, the workspace's queue capacity) changes the speed only, never the result.
@@ -1009,8 +1033,12 @@ def rasterize_grid(
         direct_pixels = int(large_pixels) if device.is_cpu else DIRECT_PIXELS
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
-    if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not 16 <= max_registers <= 255):
-        raise InvalidValueError("max_registers", f"must be None or an integer in [16, 255], got {max_registers!r}")
+    if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
+        raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
+    if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
+        max_registers = None  # the compiler's choice
+    elif max_registers is None:
+        max_registers = PASS_MAX_REGISTERS
     sizes: dict[str, int] = {}
     s, m = _screen_and_mask(screen, cell_keep, device, sizes)
     h1, w1 = (int(v) for v in size1)
@@ -1057,14 +1085,15 @@ def rasterize_grid(
         outputs=[out, hits],
         device=device,
     )
+    capacity = ws.large.shape[0]
+    overflow_threads = 1 if device.is_cpu else min(m.size, OVERFLOW_THREADS)
     wp.launch(
         rasterize_overflow_kernel,
-        dim=tuple(m.shape),
-        inputs=[s, m, float(near), count_hits, ws.cell_items],
+        dim=overflow_threads,
+        inputs=[s, m, float(near), count_hits, ws.cell_items, ws.large_count, capacity, overflow_threads],
         outputs=[out, hits],
         device=device,
     )
-    capacity = ws.large.shape[0]
     if capacity > 0:
         groups, lanes = (1, 1) if device.is_cpu else (min(capacity, RASTER_GROUPS), RASTER_LANES)
         wp.launch(
