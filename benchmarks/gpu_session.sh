@@ -7,7 +7,7 @@
 #   rasteriser probe and the render job)
 #   bash benchmarks/gpu_session.sh raster   (about a minute: the rasteriser probe at B = 64, the
 #   stage per kernel, the CPU/CUDA check of the stage)
-#   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, see docs/PERFORMANCE.md; the render
+#   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
 set -uo pipefail
@@ -28,13 +28,15 @@ if [ "$what" = quick ]; then
   timeout 40 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee "$out/geometry_512.txt" | tail -33
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 $base 2>&1 | tee "$out/probe.txt" | head -70
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 $base > "$out/probe.txt" 2>&1; grep -v "^ *[0-9]" "$out/probe.txt" | head -70
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
 fi
+# (the probe's log is written whole, and only its lines that are not sweep rows are shown: a
+# `tee | head` pipe would end tee, and the log, when head has its lines)
 if [ "$what" = raster ]; then
   # the shortest lease worth having (about a minute): the rasteriser's A/B and sweep at B = 64,
   # the stage per kernel, and the CPU/CUDA bit check of the stage
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py --views 64 $base 2>&1 | tee "$out/probe.txt" | head -60
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py --views 64 $base > "$out/probe.txt" 2>&1; grep -v "^ *[0-9]" "$out/probe.txt" | head -60
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
 fi
@@ -53,6 +55,8 @@ fi
 if [ "$what" = scale ]; then
   if ! python -c "import ray" 2>/dev/null; then
     mkdir -p /tmp/site && xz -dc .device/ray/ray-site.tar.xz | tar -x -C /tmp/site
+    # (benchmarks/stage_ray.sh keeps the programs' modes; a tarball staged before it did not)
+    find /tmp/site/ray/core -type f \( -name '*.so' -o ! -name '*.*' \) -exec chmod +x {} +
     # any wheels staged beside the tarball (none by default: the tarball holds Ray and its deps)
     if ls .device/ray/*.whl >/dev/null 2>&1; then
       python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2

@@ -322,7 +322,7 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
 
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
 def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
-    """Queued triangles (drawn by many threads) and overflow (drawn by their own thread) give the
+    """Queued triangles (drawn by many threads) and overflow (drawn by the overflow launch) give the
     same keys and hit counts as the one-thread-per-triangle pass, on a scene whose camera moves
     close to the surface so that some triangles cover many pixels. At 160², 2× magnified, more
     triangles are queued than the second launch has groups, so its groups stride over the queue."""
