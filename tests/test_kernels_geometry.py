@@ -308,7 +308,7 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
     for direct in (0, direct_pixels):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
         keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
-                                     max_registers=max_registers if direct else None, device=device, out_hits=hits)
+                                     max_registers=max_registers if direct else 0, device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy()))
         listed.append(int(ws.cell_ends.numpy()[-1]))  # box pixels left to the balanced pass
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
@@ -318,6 +318,22 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
         assert listed[1] == 0
     _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(runs[1][1], ref_hits)
+
+
+def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, monkeypatch):
+    """``load_kernels`` must load every module the defaults launch before a thread pool starts;
+    on CUDA the default register cap puts the first two passes in modules of their own."""
+    from anymatch_warp.kernels import load_kernels
+
+    load_kernels(device)
+    expected = raster.default_pass_kernels(device)
+    assert all(k.module.execs for k in expected)  # compiled and loaded before any launch
+    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    launched = []
+    real_launch = wp.launch
+    monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
+    raster.rasterize_grid(screen, cells, size1=size1, device=device)
+    assert launched[:2] == list(expected)
 
 
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])

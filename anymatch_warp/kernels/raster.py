@@ -924,6 +924,26 @@ def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
     return _count_cell_pixels(which == "count_and_draw", "unique", max_registers)
 
 
+def _default_direct_pixels(device: Any, large_pixels: int) -> int:
+    """``rasterize_grid``'s ``direct_pixels`` default (its docstring says why)."""
+    return int(large_pixels) if device.is_cpu else DIRECT_PIXELS
+
+
+def _register_cap(device: Any, max_registers: int | None) -> int | None:
+    """The cap ``rasterize_grid`` compiles its first two passes with on ``device`` (None: none)."""
+    if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
+        return None  # the compiler's choice
+    return PASS_MAX_REGISTERS if max_registers is None else int(max_registers)
+
+
+def default_pass_kernels(device: Any = None) -> tuple[wp.Kernel, wp.Kernel]:
+    """The first two passes' kernels that ``rasterize_grid`` launches with its defaults on
+    ``device``. A register-capped kernel lives in a module of its own, which loading this module
+    does not load: ``kernels.load_kernels`` loads these too."""
+    device = wp.get_device(device)
+    return _pass_kernels(_default_direct_pixels(device, LARGE_PIXELS) > 0, _register_cap(device, None))
+
+
 def _pass_kernels(draw: bool, max_registers: int | None) -> tuple[wp.Kernel, wp.Kernel]:
     """(pass-1 kernel, pass-2 kernel) for ``rasterize_grid``."""
     if max_registers is None:
@@ -1030,15 +1050,11 @@ def rasterize_grid(
         raise InvalidValueError("large_pixels", f"must be a positive integer, got {large_pixels!r}")
     device = same_device({"screen": screen}, device)
     if direct_pixels is None:
-        direct_pixels = int(large_pixels) if device.is_cpu else DIRECT_PIXELS
+        direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
     if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
         raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
-    if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
-        max_registers = None  # the compiler's choice
-    elif max_registers is None:
-        max_registers = PASS_MAX_REGISTERS
     sizes: dict[str, int] = {}
     s, m = _screen_and_mask(screen, cell_keep, device, sizes)
     h1, w1 = (int(v) for v in size1)
@@ -1062,7 +1078,7 @@ def rasterize_grid(
         raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cell_items.shape))
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
-    count_kernel, box_kernel = _pass_kernels(direct_pixels > 0, max_registers)
+    count_kernel, box_kernel = _pass_kernels(direct_pixels > 0, _register_cap(device, max_registers))
     wp.launch(
         count_kernel,
         dim=tuple(m.shape),
