@@ -17,6 +17,7 @@ import collections
 import contextlib
 import shutil
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -30,7 +31,7 @@ def timed_file_writes(table: dict):
 
     from anymatch_warp.pipeline import events, writer
 
-    lock = __import__("threading").Lock()
+    lock = threading.Lock()
 
     def wrap(fn, kind_of):
         def timed(path, *args, **kwargs):

@@ -22,9 +22,10 @@ in its own thread lets the lanes of a warp walk different triangles, rows and pi
 runs their paths one after another. Instead, one thread per cell sets up its two triangles and
 counts their box pixels (it can also draw at once those whose box has a few pixels,
 ``direct_pixels``; on an H100 that was slower), a prefix sum lays those pixels out as one list,
-and a balanced launch tests that list in a flat loop, one pixel per lane per iteration. Both test in int32 for triangles whose corners span less
-than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many
-threads, and those threads test only the rows' spans.
+and a balanced launch tests that list in a flat loop, one pixel per lane per iteration. Both
+draw in int32, for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles
+are queued for a launch that gives each one many threads, and those threads test only the rows'
+spans.
 """
 
 from __future__ import annotations
@@ -574,10 +575,10 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
         out_keys: wp.array3d(dtype=wp.uint64),
         out_hits: wp.array3d(dtype=wp.int32),
     ):
-        # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels (most of
-        # them, for a mesh of pixels seen from a similar distance) is drawn here, with the set-up
-        # this pass makes anyway and a loop short enough to keep the lanes of a warp together. The
-        # others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
+        # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels is drawn
+        # here, with the set-up this pass makes anyway (the CPU's default, which saves the second
+        # set-up; on an H100 it was slower: the lanes' boxes differ and the kernel needs ~100
+        # registers). The others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
         # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
         # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
         # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
@@ -1021,8 +1022,8 @@ def rasterize_grid(
         near: triangles with any corner at z < near are rejected.
         direct_pixels: bounding-box size (pixels) up to which the counting thread draws a
             triangle itself (0: none, the balanced pass draws them; default ``DIRECT_PIXELS`` on
-            CUDA, where a longer loop would let the lanes drift apart, and ``large_pixels`` on
-            the CPU, which gains nothing from the balance and saves the second set-up).
+            CUDA, 0, since any drawing there measured slower, and ``large_pixels`` on the CPU,
+            which gains nothing from the balance and saves the second set-up).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
