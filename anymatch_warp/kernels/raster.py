@@ -692,10 +692,13 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
                     t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
                     pixels = box_pixels(t)
                     p = pixel_setup(t)
-                    width = wp.int64(t.x1 - t.x0 + 1)
-                    row = offset // width
-                    py = t.y0 + int(row)
-                    px = t.x0 + int(offset - row * width)
+                    # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32,
+                    # whose division is several times cheaper than int64's
+                    local = int(offset)
+                    width = t.x1 - t.x0 + 1
+                    row = local // width
+                    py = t.y0 + row
+                    px = t.x0 + local - row * width
                     triangle_end = item + pixels - offset
                 if covers_pixel(p, px, py):
                     offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
