@@ -55,12 +55,6 @@ fi
 if [ "$what" = scale ]; then
   if ! python -c "import ray" 2>/dev/null; then
     mkdir -p /tmp/site && xz -dc .device/ray/ray-site.tar.xz | tar -x -C /tmp/site
-    # (benchmarks/stage_ray.sh keeps the programs' modes; a tarball staged before it did not)
-    find /tmp/site/ray/core -type f \( -name '*.so' -o ! -name '*.*' \) -exec chmod +x {} +
-    # any wheels staged beside the tarball (none by default: the tarball holds Ray and its deps)
-    if ls .device/ray/*.whl >/dev/null 2>&1; then
-      python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/ray/*.whl 2>&1 | tail -2
-    fi
   fi
   # one Ray for all worker counts (as a long-lived cluster runs job after job), then a fresh Ray each
   timeout ${SCALE_TIMEOUT:-420} python benchmarks/bench_scale.py --gpu --images ${SCALE_IMAGES:-32} --size 512 \

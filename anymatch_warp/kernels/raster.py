@@ -692,8 +692,8 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
                     t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
                     pixels = box_pixels(t)
                     p = pixel_setup(t)
-                    # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32,
-                    # whose division is several times cheaper than int64's
+                    # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32
+                    # (an int64 division is a long software routine on the GPU)
                     local = int(offset)
                     width = t.x1 - t.x0 + 1
                     row = local // width

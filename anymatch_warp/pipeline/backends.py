@@ -110,6 +110,20 @@ class ImageNetwork(Protocol):
         ...
 
 
+def content_digest(kind: str, *parts: Any) -> bytes:
+    """A digest of arrays' (shape, dtype, bytes) and strings, for caches and shared files keyed by
+    content (the writer's hard links, SIFT's image0 features): same digest, same content."""
+    h = hashlib.blake2b(kind.encode(), digest_size=20)
+    for part in parts:
+        if isinstance(part, str):
+            h.update(b"s%d:" % len(part) + part.encode())
+        else:
+            a = np.ascontiguousarray(part)
+            h.update(f"a{a.shape}{a.dtype.str}:".encode())
+            h.update(a.data)
+    return h.digest()
+
+
 def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
     """Hex sha256 of a file's bytes, for recording which weights made a dataset."""
     p = Path(path)

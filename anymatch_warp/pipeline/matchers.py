@@ -30,7 +30,6 @@ and a missing or unusable weights file is a one-line :class:`~anymatch_warp.erro
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import shlex
 import subprocess
@@ -46,7 +45,7 @@ import numpy as np
 
 from anymatch_warp.errors import ConfigError, InvalidValueError, ModelError, ShapeError
 from anymatch_warp.kernels._host import to_numpy
-from anymatch_warp.pipeline.backends import load_torch_module, device_name, one_line_reason, register_architecture
+from anymatch_warp.pipeline.backends import content_digest, load_torch_module, device_name, one_line_reason, register_architecture
 
 
 @dataclass(frozen=True)
@@ -176,7 +175,7 @@ class SiftMatcher:
     FEATURES0_CACHED = 8  # image0s whose features are kept (a pool works on a few sources at once)
 
     def _image0_features(self, gray: np.ndarray) -> tuple:
-        key = hashlib.blake2b(gray.tobytes(), digest_size=16, person=str(gray.shape).encode()[:16]).digest()
+        key = content_digest("sift-gray", gray)
         with self._features0_lock:
             if key in self._features0:
                 self._features0.move_to_end(key)

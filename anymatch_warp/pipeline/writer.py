@@ -19,7 +19,6 @@ half-written manifest line, and removes pair folders that never got their row.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -33,6 +32,7 @@ import cv2
 import numpy as np
 
 from anymatch_warp.errors import ConfigError, ShapeError
+from anymatch_warp.pipeline.backends import content_digest
 
 FORMAT_VERSION = 1
 
@@ -89,19 +89,6 @@ def _nan_to_none(value: Any) -> Any:
     if isinstance(value, np.ndarray) and value.dtype.kind == "f":
         return [_nan_to_none(v) for v in value.tolist()]
     return value
-
-
-def content_digest(kind: str, *parts: Any) -> bytes:
-    """A digest of arrays' (shape, dtype, bytes) and strings: same digest, same file content."""
-    h = hashlib.blake2b(kind.encode(), digest_size=20)
-    for part in parts:
-        if isinstance(part, str):
-            h.update(b"s%d:" % len(part) + part.encode())
-        else:
-            a = np.ascontiguousarray(part)
-            h.update(f"a{a.shape}{a.dtype.str}:".encode())
-            h.update(a.data)
-    return h.digest()
 
 
 def read_rows(path: Path, *, repair: bool) -> list[dict]:
