@@ -5,8 +5,8 @@
 #   bash benchmarks/gpu_session.sh [tests|bench|all|quick]   (all: about 3 minutes on an H100; quick: about 3:
 #   the Warp-kernel tests, the CPU/CUDA bit check, 512² geometry, the event benchmark, the
 #   rasteriser probe and the render job)
-#   bash benchmarks/gpu_session.sh raster   (about a minute: the rasteriser probe at B = 64, the
-#   stage per kernel, the CPU/CUDA check of the stage)
+#   bash benchmarks/gpu_session.sh raster   (about two minutes: the rasteriser probe at B = 64, the
+#   stage per kernel, the CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -16,8 +16,6 @@ out=${OUT:-/tmp/out}; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 clang=$(python -c "import warp, os; print(os.path.join(os.path.dirname(warp.__file__), 'bin', 'warp-clang.so'))" 2>/dev/null)
 if [ -n "$clang" ] && [ ! -f "$clang" ] && [ -f /tmp/warp-clang.so.xz ]; then xz -dc /tmp/warp-clang.so.xz > "$clang"; fi
-# the rasteriser probe's A/B: an older raster.py as benchmarks/_baseline_raster.py, if carried
-base=""; [ -f benchmarks/_baseline_raster.py ] && base="--baseline _baseline_raster"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
   # every Warp test runs on cpu and cuda:0 (tests/conftest.py); tests of absent optional packages skip
@@ -28,7 +26,7 @@ if [ "$what" = quick ]; then
   timeout 40 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee "$out/geometry_512.txt" | tail -33
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 $base > "$out/probe.txt" 2>&1; grep -v "^ *[0-9]" "$out/probe.txt" | head -70
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 16 > "$out/probe.txt" 2>&1; grep -v "^ *[0-9]" "$out/probe.txt" | head -70
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
 fi
 # (the probe's log is written whole, and only its lines that are not sweep rows are shown: a
@@ -36,9 +34,10 @@ fi
 if [ "$what" = raster ]; then
   # the shortest lease worth having (about a minute): the rasteriser's A/B and sweep at B = 64,
   # the stage per kernel, and the CPU/CUDA bit check of the stage
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py --views 64 $base > "$out/probe.txt" 2>&1; grep -v "^ *[0-9]" "$out/probe.txt" | head -60
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; cat "$out/probe.txt" | head -60
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
+  timeout 150 python -m pytest -q -p no:cacheprovider tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log

@@ -5,17 +5,15 @@ call against its schedule (the direct-draw and large-triangle thresholds, pixels
 threads); and floors of the same launch shape: a kernel that
 only reads each cell's corners, and a device-wide fill of the keys.
 
-    PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64] [--baseline MODULE]
+    PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64]
 
-``--baseline`` names a module with an older ``rasterize_grid(..., queue=...)`` and
-``make_large_triangle_queue`` (e.g. a copy of a previous raster.py), timed on the same inputs and
-checked for identical keys, for an A/B on one card.
+Both schedules (``warp``, the default, and ``balanced``) are timed on the same inputs and checked
+for identical keys, an A/B on one card.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 
 import numpy as np
 import warp as wp
@@ -37,7 +35,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, nargs="+", default=[64])
-    ap.add_argument("--baseline", default=None)
     ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -48,65 +45,41 @@ def main() -> None:
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
         reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
-        print(f"B={b}: box pixels in the balanced pass {int(ws.cell_ends.numpy()[-1]):,}, queued large triangles "
-              f"{int(ws.large_count.numpy()[0]):,} (capacity {ws.large.shape[0]:,})")
-        for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
-            with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
-                raster.rasterize_grid(stage.screen, stage.cells, **call)
-        for r in timer.timing_results if not d.is_cpu else []:
-            print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
+        raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)
+        print(f"B={b}: box pixels listed {int(ws.cell_ends.numpy()[-1]):,}, queued large triangles "
+              f"{int(ws.large_count.numpy()[0]):,} (capacity {ws.large.shape[0]:,}); balanced keys identical "
+              f"{np.array_equal(stage.keys.numpy(), reference)}")
+        for schedule in raster.SCHEDULES:
+            for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
+                with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
+                    raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, **call)
+            print(f"  schedule {schedule}:")
+            for r in timer.timing_results if not d.is_cpu else []:
+                print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
         floor = wp.zeros(tuple(stage.cells.shape), dtype=wp.float32, device=d)
         rows = [
             ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
             ("floor: fill the keys", lambda: stage.keys.fill_(raster.EMPTY_KEY)),
             ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
+            ("schedule balanced, its defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)),
         ]
-        if args.baseline:
-            old = importlib.import_module(args.baseline)
-            queue = old.make_large_triangle_queue(old.DEFAULT_QUEUE_CAPACITY, device=d)
-            old_keys = wp.empty_like(stage.keys)
-            old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)
-            # the depth formula changed since some baselines (one inverse-depth plane): compare the
-            # triangle at each pixel exactly and the depth as a relative difference
-            base = old_keys.numpy()
-            covered = reference != raster.EMPTY_KEY
-            z_new, z_old = (np.uint32(reference >> 32).view(np.float32), np.uint32(base >> 32).view(np.float32))
-            rel = np.abs(z_new[covered].astype(np.float64) - z_old[covered]) / z_old[covered]
-            print(f"  baseline: keys identical {np.array_equal(base, reference)}, same triangle everywhere "
-                  f"{np.array_equal(base & 0xFFFFFFFF, reference & 0xFFFFFFFF)}, depth max rel diff {rel.max(initial=0):.2e}")
-            rows.append((f"baseline {args.baseline}", lambda: old.rasterize_grid(stage.screen, stage.cells, size1=(size, size), queue=queue, device=d, out=old_keys)))
         timed = {}
         for name, fn in rows:
             timed[name] = time_it(fn, args.device, 3, 20)
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, schedule) of every configuration whose keys were identical
-        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'chunk':>6} {'threads':>8} {'ms':>8}  {'listed':>11}  keys")
-        for direct in (0, 4, 64) if d.is_cpu else (0, 4, 16):
-            for large in (64,) if d.is_cpu else (128, 256, 512, 1024):
-                for chunk in (8, 16, 32)[: 1 if d.is_cpu else 3]:
-                    for threads in (1 << 18, 1 << 20)[: 1 if d.is_cpu else 2]:
-                        fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
-                                                           pixel_chunk=chunk, pixel_threads=threads, **call)
-                        ms = time_it(fn, args.device, 2, 10)
-                        same = np.array_equal(stage.keys.numpy(), reference)
-                        listed = int(ws.cell_ends.numpy()[-1])  # box pixels left to the balanced pass
-                        print(f"  {direct:>13} {large:>12} {chunk:>6} {threads:>8} {ms:8.3f}  {listed:>11,}  "
-                              f"{'identical' if same else 'DIFFER'}")
-                        if same:
-                            swept.append((ms, dict(direct_pixels=direct, large_pixels=large, pixel_chunk=chunk, pixel_threads=threads)))
-        if not d.is_cpu and b == args.views[0]:
-            # the register cap of the first two passes (0: the compiler's choice, ~100 registers
-            # and 25% occupancy), defaults otherwise; for the first batch size only (each cap
-            # compiles two modules)
-            print(f"  {'direct_pixels':>13} {'max_registers':>13} {'ms':>8}  keys")
-            for direct in (0, 4):
-                for regs in (0, 64, 72, 80, 96):  # 2, 4, 3, 3 and 2 blocks of 256 threads per SM
-                    fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, max_registers=regs, **call)  # noqa: E731
-                    ms = time_it(fn, args.device, 2, 10)
-                    same = np.array_equal(stage.keys.numpy(), reference)
-                    print(f"  {direct:>13} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
-                    if same:
-                        swept.append((ms, dict(direct_pixels=direct, max_registers=regs)))
+        print(f"  {'schedule':>9} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
+        caps = (None,) if d.is_cpu else (None, 0, 48, 64, 96, 128)
+        configs = [("warp", large, None) for large in (64, 128, 512)] + [("warp", 256, regs) for regs in caps]
+        if not d.is_cpu:
+            configs += [("balanced", 256, regs) for regs in (0, 80)]
+        for schedule, large, regs in configs:
+            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, large_pixels=large, max_registers=regs, **call)  # noqa: E731
+            ms = time_it(fn, args.device, 2, 10)
+            same = np.array_equal(stage.keys.numpy(), reference)
+            print(f"  {schedule:>9} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+            if same:
+                swept.append((ms, dict(schedule=schedule, large_pixels=large, max_registers=regs)))
         if swept:
             ms, best = min(swept, key=lambda r: r[0])
             options = ", ".join(f"{k}={v}" for k, v in best.items())

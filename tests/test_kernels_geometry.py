@@ -182,7 +182,8 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
     hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
     ws = raster.make_raster_workspace(screen.shape, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=0, large_pixels=1 << 16, workspace=ws, device=device, out_hits=hits).numpy()
+    keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=0, large_pixels=1 << 16, workspace=ws,
+                                 device=device, out_hits=hits).numpy()
     items = ws.cell_items.numpy()
     assert (items & 3).any() and int(ws.large_count.numpy()[0]) > 0  # both passes drew
     assert (items >> 4).max() > 1000  # a triangle-0 box of over 1,000 pixels in the balanced pass
@@ -192,11 +193,17 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     assert (ref_hits > 0).mean() > 0.3
     # the same triangles drawn by the counting pass, as far as the int32 bound lets it
     direct_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    direct = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=1 << 16, large_pixels=1 << 16, workspace=ws,
+    direct = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=1 << 16, large_pixels=1 << 16, workspace=ws,
                                    device=device, out_hits=direct_hits).numpy()
     assert not (ws.cell_items.numpy() & 3).any()  # nothing was left to the balanced pass
     np.testing.assert_array_equal(direct, keys)
     np.testing.assert_array_equal(direct_hits.numpy(), ref_hits)
+    # and by the one-pass schedule's pooled warp (boxes up to 64 px wide)
+    warp_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
+    pooled = raster.rasterize_grid(screen, cells, size1=size1, schedule="warp", large_pixels=1 << 16, workspace=ws, device=device,
+                                   out_hits=warp_hits).numpy()
+    np.testing.assert_array_equal(pooled, keys)
+    np.testing.assert_array_equal(warp_hits.numpy(), ref_hits)
 
 
 def test_resolve_matches_reference(device, rng):
@@ -284,8 +291,8 @@ def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, t
     runs = []
     for schedule in ((1 << 40, 1), (chunk, threads)):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=0, large_pixels=1 << 20, workspace=ws, pixel_chunk=schedule[0],
-                                     pixel_threads=schedule[1], device=device, out_hits=hits)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=0, large_pixels=1 << 20, workspace=ws,
+                                     pixel_chunk=schedule[0], pixel_threads=schedule[1], device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy()))
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
     np.testing.assert_array_equal(runs[1][1], runs[0][1])
@@ -307,7 +314,7 @@ def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng
     runs, listed = [], []
     for direct in (0, direct_pixels):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
+        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
                                      max_registers=max_registers if direct else 0, device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy()))
         listed.append(int(ws.cell_ends.numpy()[-1]))  # box pixels left to the balanced pass
@@ -333,11 +340,32 @@ def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, mo
     real_launch = wp.launch
     monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
     raster.rasterize_grid(screen, cells, size1=size1, device=device)
-    assert launched[:2] == list(expected)
+    assert launched[: len(expected)] == list(expected)
 
 
+@pytest.mark.parametrize("max_registers", [None, 0, 64])
+def test_warp_schedule_matches_the_balanced_schedule(device, rng, max_registers):
+    """The one-pass schedule (a warp's lanes pool their triangles' box pixels), with or without a
+    register cap, gives the keys and hits of the balanced pass and of the brute-force reference,
+    on a scene of 1 to ~100-pixel triangles, some of them queued."""
+    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    ws = raster.make_raster_workspace(screen.shape, device=device)
+    runs = []
+    for schedule, regs in (("balanced", 0), ("warp", max_registers)):
+        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule=schedule, large_pixels=32, max_registers=regs, workspace=ws,
+                                     device=device, out_hits=hits)
+        runs.append((keys.numpy(), hits.numpy(), int(ws.large_count.numpy()[0])))
+    np.testing.assert_array_equal(runs[1][0], runs[0][0])
+    np.testing.assert_array_equal(runs[1][1], runs[0][1])
+    assert runs[1][2] == runs[0][2] > 0
+    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(runs[1][1], ref_hits)
+
+
+@pytest.mark.parametrize("schedule", raster.SCHEDULES)
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
-def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
+def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size, schedule):
     """Queued triangles (drawn by many threads) and overflow (drawn by the overflow launch) give the
     same keys and hit counts as the one-thread-per-triangle pass, on a scene whose camera moves
     close to the surface so that some triangles cover many pixels. At 160², 2× magnified, more
@@ -351,10 +379,10 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     cells = geometry.cull_depth_edges(depth, device=device)
     plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
     no_queue = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
-    plain = raster.rasterize_grid(screen, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
+    plain = raster.rasterize_grid(screen, cells, size1=(h, w), schedule=schedule, workspace=no_queue, device=device, out_hits=plain_hits)
     ws = raster.make_raster_workspace(screen.shape, large_capacity=capacity, device=device)
     split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    split = raster.rasterize_grid(screen, cells, size1=(h, w), direct_pixels=0, large_pixels=large_pixels, workspace=ws,
+    split = raster.rasterize_grid(screen, cells, size1=(h, w), schedule=schedule, direct_pixels=0, large_pixels=large_pixels, workspace=ws,
                                   device=device, out_hits=split_hits)
     np.testing.assert_array_equal(split.numpy(), plain.numpy())
     np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())

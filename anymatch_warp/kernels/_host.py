@@ -141,3 +141,12 @@ def check_intrinsics_values(K: np.ndarray, name: str, *, pinhole: bool = True) -
         raise InvalidValueError(name, "focal lengths fx, fy must be positive")
     if pinhole and (np.any(K[:, 0, 1] != 0) or np.any(K[:, 1, 0] != 0) or np.any(K[:, 2] != [0, 0, 1])):
         raise InvalidValueError(name, "must be a zero-skew pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+
+
+def flat_launch_size(name: str, shape: tuple[int, ...]) -> int:
+    """The element count of ``shape``, for a one-dimensional launch whose kernel unravels its
+    32-bit index itself; a ShapeError if that index could overflow."""
+    size = int(np.prod([int(v) for v in shape], dtype=np.int64))
+    if size > 2**31 - 64:
+        raise ShapeError(name, "fewer than 2^31 elements in all (launch indices are 32-bit)", tuple(shape))
+    return size

@@ -39,7 +39,8 @@ import numpy as np
 import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
-from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
+from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
+from anymatch_warp.kernels.geometry import view_row_col
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -541,6 +542,151 @@ def draw_box_pixels(
                 offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
 
 
+# Warp-level cooperation for the one-pass schedule. On CUDA a warp is 32 lanes; Warp's CPU backend
+# runs one thread at a time, so there a "warp" is one lane and each function below is the identity:
+# the same kernel source draws a lane's own pixels on the CPU and the warp's pooled pixels on CUDA.
+# The kernels that call these launch a multiple of 32 threads, so every lane reaches every call.
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+return 32;
+#else
+return 1;
+#endif
+"""
+)
+def warp_lanes() -> int:
+    """Lanes of a warp: 32 on CUDA, 1 on the CPU."""
+    ...
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+return (int)(threadIdx.x & 31u);
+#else
+return 0;
+#endif
+"""
+)
+def warp_lane() -> int:
+    """This thread's lane in its warp (0 on the CPU)."""
+    ...
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+return __shfl_sync(0xffffffffu, x, lane);
+#else
+return x;
+#endif
+"""
+)
+def warp_read_int(x: int, lane: int) -> int:
+    """Lane ``lane``'s value of x (every lane of the warp must call it)."""
+    ...
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+return __shfl_sync(0xffffffffu, x, lane);
+#else
+return x;
+#endif
+"""
+)
+def warp_read_float(x: float, lane: int) -> float:
+    """Lane ``lane``'s value of x (every lane of the warp must call it)."""
+    ...
+
+
+@wp.func_native(
+    """
+int sum = x;
+#if defined(__CUDA_ARCH__)
+const int me = (int)(threadIdx.x & 31u);
+for (int d = 1; d < 32; d <<= 1) {
+    const int y = __shfl_up_sync(0xffffffffu, sum, d);
+    if (me >= d) sum += y;
+}
+#endif
+return sum;
+"""
+)
+def warp_inclusive_sum(x: int) -> int:
+    """x summed over lanes 0 … this lane of the warp (every lane must call it)."""
+    ...
+
+
+@wp.func
+def draw_warp_pixels(
+    p: PixelSetup,
+    n: int,
+    view: int,
+    count_hits: int,
+    out_keys: wp.array3d(dtype=wp.uint64),
+    out_hits: wp.array3d(dtype=wp.int32),
+):
+    """The warp's lanes test the box pixels of their triangles together: lane L's ``n`` pixels
+    (its triangle's box, row by row) follow those of lanes 0 … L−1 in one list, and each round
+    every lane takes one pixel of it, reading its triangle from the lane that set it up. So a
+    warp runs ⌈Σn / 32⌉ rounds, not max n, whatever the mix of box sizes; a lane with n = 0
+    still takes part. Every lane of the warp must call it (``n`` may be 0)."""
+    lanes = warp_lanes()
+    lane = warp_lane()
+    ends = warp_inclusive_sum(n)
+    starts = ends - n
+    total = warp_read_int(ends, lanes - 1)
+    shape = p.ties | ((p.x1 - p.x0 + 1) << 3)  # the fill rule's 3 bits and the box's width
+    tri = int(p.tri)
+    base = int(0)
+    while base < total:  # the same rounds in every lane
+        item = base + lane
+        # the lane whose pixels hold ``item``: the first with ends > item (binary lifting)
+        owner = int(0)
+        step = lanes >> 1
+        while step > 0:
+            if warp_read_int(ends, owner + step - 1) <= item:
+                owner += step
+            step = step >> 1
+        local = item - warp_read_int(starts, owner)
+        e0 = warp_read_int(p.at_box[0], owner)
+        e1 = warp_read_int(p.at_box[1], owner)
+        e2 = warp_read_int(p.at_box[2], owner)
+        sx0 = warp_read_int(p.step_x[0], owner)
+        sx1 = warp_read_int(p.step_x[1], owner)
+        sx2 = warp_read_int(p.step_x[2], owner)
+        sy0 = warp_read_int(p.step_y[0], owner)
+        sy1 = warp_read_int(p.step_y[1], owner)
+        sy2 = warp_read_int(p.step_y[2], owner)
+        owner_shape = warp_read_int(shape, owner)
+        x0 = warp_read_int(p.x0, owner)
+        y0 = warp_read_int(p.y0, owner)
+        origin = wp.vec2(warp_read_float(p.origin[0], owner), warp_read_float(p.origin[1], owner))
+        inv_depth = wp.vec3(
+            warp_read_float(p.inv_depth[0], owner), warp_read_float(p.inv_depth[1], owner), warp_read_float(p.inv_depth[2], owner)
+        )
+        owner_tri = warp_read_int(tri, owner)
+        owner_view = warp_read_int(view, owner)
+        if item < total:
+            box_width = owner_shape >> 3
+            dy = local // box_width
+            dx = local - dy * box_width
+            # as covers_pixel
+            e0 += sx0 * dx + sy0 * dy
+            e1 += sx1 * dx + sy1 * dy
+            e2 += sx2 * dx + sy2 * dy
+            if (e0 > 0 or (e0 == 0 and (owner_shape & 1) != 0)) and (e1 > 0 or (e1 == 0 and (owner_shape & 2) != 0)) and (
+                e2 > 0 or (e2 == 0 and (owner_shape & 4) != 0)
+            ):
+                offer_depth(origin, inv_depth, wp.uint64(owner_tri), owner_view, x0 + dx, y0 + dy, count_hits, out_keys, out_hits)
+        base += lanes
+
+
 def _kernel_options(module: Any, max_registers: int | None) -> dict:
     """wp.kernel options of a pass's kernel: in this module, or (``module="unique"``, for a CUDA
     register cap) in a module of its own with this module's options."""
@@ -581,7 +727,7 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
         # registers). The others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
         # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
         # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
-        # large-triangle queue instead while it has room, else to the overflow pass (bit k + 2).
+        # large-triangle queue instead (``rasterize_overflow_kernel`` says what a full queue does).
         view, i, j = wp.tid()
         cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
         n = wp.int64(0)
@@ -613,15 +759,10 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
                             items = items | (int(pixels) << 4)
                         n += pixels
                         items = items | (1 << k)
-                    else:
-                        queued = False
-                        if out_large.shape[0] > 0:
-                            slot = wp.atomic_add(out_large_count, 0, 1)
-                            if slot < out_large.shape[0]:
-                                out_large[slot] = wp.vec4i(view, i, j, k)
-                                queued = True
-                        if not queued:
-                            items = items | (4 << k)  # the queue is full: drawn by rasterize_overflow_kernel
+                    else:  # queued (out_large_count counts every one, queued or not)
+                        slot = wp.atomic_add(out_large_count, 0, 1)
+                        if slot < out_large.shape[0]:
+                            out_large[slot] = wp.vec4i(view, i, j, k)
         out_cell_pixels[cell] = n
         out_cell_items[view, i, j] = items
 
@@ -716,6 +857,71 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
 rasterize_box_pixels_kernel = _rasterize_box_pixels()
 
 
+def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
+    """The one-pass schedule's kernel (a factory, as ``_count_cell_pixels``, for register caps)."""
+
+    def rasterize_cells_kernel(
+        screen: wp.array3d(dtype=wp.vec3),
+        cell_keep: wp.array3d(dtype=wp.uint8),
+        near: float,
+        count_hits: int,
+        large_pixels: int,
+        out_large: wp.array(dtype=wp.vec4i),
+        out_large_count: wp.array(dtype=wp.int32),
+        out_keys: wp.array3d(dtype=wp.uint64),
+        out_hits: wp.array3d(dtype=wp.int32),
+    ):
+        # One thread per cell (the launch is rounded up to whole warps; the extra lanes have no
+        # cell), each triangle set up once: triangle k of the warp's 32 cells is drawn by the whole
+        # warp (``draw_warp_pixels``), so the lanes stay in step whatever their boxes. A triangle
+        # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
+        # queued instead (out_large_count counts every one, queued or not).
+        vij = view_row_col(wp.tid(), cell_keep.shape[1], cell_keep.shape[2])
+        view = vij[0]
+        i = vij[1]
+        j = vij[2]
+        drawn = False
+        if view < cell_keep.shape[0]:
+            drawn = cell_keep[view, i, j] != wp.uint8(0)
+        p00 = wp.vec3()
+        p01 = wp.vec3()
+        p10 = wp.vec3()
+        p11 = wp.vec3()
+        if drawn:
+            p00 = screen[view, i, j]
+            p01 = screen[view, i, j + 1]
+            p10 = screen[view, i + 1, j]
+            p11 = screen[view, i + 1, j + 1]
+        width = screen.shape[2]
+        for k in range(2):
+            n = int(0)
+            p = PixelSetup()
+            if drawn:
+                # grid_triangle_rows/cols's order: k = 0: p00, p01, p10; k = 1: p01, p11, p10
+                a = p00
+                b = p01
+                if k == 1:
+                    a = p01
+                    b = p11
+                t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+                if t.valid != 0:
+                    pixels = box_pixels(t)
+                    if pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
+                        n = int(pixels)
+                        p = pixel_setup(t)
+                    else:
+                        slot = wp.atomic_add(out_large_count, 0, 1)
+                        if slot < out_large.shape[0]:
+                            out_large[slot] = wp.vec4i(view, i, j, k)
+            draw_warp_pixels(p, n, view, count_hits, out_keys, out_hits)
+
+    _name_variant(rasterize_cells_kernel, "rasterize_cells_kernel", max_registers)
+    return wp.kernel(rasterize_cells_kernel, module=module, **_kernel_options(module, max_registers))
+
+
+rasterize_cells_kernel = _rasterize_cells()
+
+
 @wp.kernel
 def rasterize_large_kernel(
     screen: wp.array3d(dtype=wp.vec3),
@@ -735,7 +941,9 @@ def rasterize_large_kernel(
     # (dim = (n_groups, n_lanes)) that stride over the queue, so its size does not follow the
     # capacity; on the CPU one group of one lane walks the whole queue.
     group, lane = wp.tid()
-    n_queued = wp.min(large_count[0], large.shape[0])
+    n_queued = large_count[0]
+    if n_queued > large.shape[0]:
+        return  # the queue overflowed: rasterize_overflow_kernel draws every large triangle
     slot = group
     while slot < n_queued:
         e = large[slot]
@@ -751,30 +959,30 @@ def rasterize_overflow_kernel(
     cell_keep: wp.array3d(dtype=wp.uint8),
     near: float,
     count_hits: int,
-    cell_items: wp.array3d(dtype=wp.int32),
+    large_pixels: int,
     large_count: wp.array(dtype=wp.int32),
     capacity: int,
     n_threads: int,
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    # The triangles the queue had no room for (bits 2, 3 of cell_items), drawn with the rows'
-    # spans by a fixed grid of threads striding over the cells. When the queue took them all
-    # (large_count counts every try), the threads leave before reading a cell: a launch over
-    # every cell cost 0.24 ms at B = 64, 512² on an H100 to find nothing.
-    if capacity > 0 and large_count[0] <= capacity:
+    # When more triangles were large than the queue holds (large_count counts every one), this
+    # launch draws them all, with the rows' spans, by a fixed grid of threads striding over the
+    # cells, and rasterize_large_kernel draws none: no cell has to record which triangles found a
+    # slot. Otherwise the threads leave before reading a cell (a launch over every cell cost
+    # 0.24 ms at B = 64, 512² on an H100 to find nothing).
+    if large_count[0] <= capacity:
         return
-    rows = cell_items.shape[1]
-    cols = cell_items.shape[2]
+    rows = cell_keep.shape[1]
+    cols = cell_keep.shape[2]
     per_view = rows * cols
-    for cell in range(wp.tid(), cell_items.shape[0] * per_view, n_threads):
+    for cell in range(wp.tid(), cell_keep.shape[0] * per_view, n_threads):
         view = cell // per_view
         i = (cell - view * per_view) // cols
         j = cell - view * per_view - i * cols
-        mask = (cell_items[view, i, j] >> 2) & 3
         for k in range(2):
-            if ((mask >> k) & 1) != 0:
-                t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+            if t.valid != 0 and not (box_pixels(t) <= wp.int64(large_pixels) and fits_pixel_pass(t)):
                 draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
 
 
@@ -800,7 +1008,10 @@ def resolve_pixels_kernel(
     out_corr: wp.array3d(dtype=wp.vec2),
     out_attributes: wp.array4d(dtype=float),
 ):
-    view, y, x = wp.tid()
+    vyx = view_row_col(wp.tid(), keys.shape[1], keys.shape[2])  # a flat launch over (B, H1, W1)
+    view = vyx[0]
+    y = vyx[1]
+    x = vyx[2]
     key = keys[view, y, x]
     if key == _EMPTY:
         out_valid[view, y, x] = wp.uint8(0)
@@ -853,7 +1064,10 @@ def resolve_source_visibility_kernel(
     out_corr: wp.array3d(dtype=wp.vec2),
     out_visible: wp.array3d(dtype=wp.uint8),
 ):
-    view, y, x = wp.tid()
+    vyx = view_row_col(wp.tid(), screen.shape[1], screen.shape[2])  # a flat launch over (B, H, W)
+    view = vyx[0]
+    y = vyx[1]
+    x = vyx[2]
     s = screen[view, y, x]
     out_visible[view, y, x] = wp.uint8(0)
     if depth0[view, y, x] <= 0.0 or s[2] < near:
@@ -922,7 +1136,9 @@ _CAN_CAP_REGISTERS = "cuda_max_registers" in inspect.signature(wp.kernel).parame
 
 @functools.lru_cache(maxsize=None)
 def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
-    """A register-capped pass kernel (``which``: "count", "count_and_draw" or "box"), made once."""
+    """A register-capped pass kernel (``which``: "cells", "count", "count_and_draw" or "box"), made once."""
+    if which == "cells":
+        return _rasterize_cells("unique", max_registers)
     if which == "box":
         return _rasterize_box_pixels("unique", max_registers)
     return _count_cell_pixels(which == "count_and_draw", "unique", max_registers)
@@ -934,22 +1150,25 @@ def _default_direct_pixels(device: Any, large_pixels: int) -> int:
 
 
 def _register_cap(device: Any, max_registers: int | None) -> int | None:
-    """The cap ``rasterize_grid`` compiles its first two passes with on ``device`` (None: none)."""
+    """The cap ``rasterize_grid`` compiles its drawing passes with on ``device`` (None: none)."""
     if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
         return None  # the compiler's choice
     return PASS_MAX_REGISTERS if max_registers is None else int(max_registers)
 
 
-def default_pass_kernels(device: Any = None) -> tuple[wp.Kernel, wp.Kernel]:
-    """The first two passes' kernels that ``rasterize_grid`` launches with its defaults on
-    ``device``. A register-capped kernel lives in a module of its own, which loading this module
-    does not load: ``kernels.load_kernels`` loads these too."""
+def default_pass_kernels(device: Any = None) -> tuple[wp.Kernel, ...]:
+    """The drawing kernels that ``rasterize_grid`` launches first with its defaults on ``device``.
+    A register-capped kernel lives in a module of its own, which loading this module does not
+    load: ``kernels.load_kernels`` loads these too."""
     device = wp.get_device(device)
-    return _pass_kernels(_default_direct_pixels(device, LARGE_PIXELS) > 0, _register_cap(device, None))
+    return _pass_kernels(SCHEDULE, _default_direct_pixels(device, LARGE_PIXELS) > 0, _register_cap(device, None))
 
 
-def _pass_kernels(draw: bool, max_registers: int | None) -> tuple[wp.Kernel, wp.Kernel]:
-    """(pass-1 kernel, pass-2 kernel) for ``rasterize_grid``."""
+def _pass_kernels(schedule: str, draw: bool, max_registers: int | None) -> tuple[wp.Kernel, ...]:
+    """The drawing kernels of ``schedule`` before the large-triangle launches: (one-pass kernel,)
+    or (pass-1 kernel, pass-2 kernel)."""
+    if schedule == "warp":
+        return (rasterize_cells_kernel if max_registers is None else _capped_kernel("cells", int(max_registers)),)
     if max_registers is None:
         return (count_and_draw_cell_pixels_kernel if draw else count_cell_pixels_kernel), rasterize_box_pixels_kernel
     return _capped_kernel("count_and_draw" if draw else "count", int(max_registers)), _capped_kernel("box", int(max_registers))
@@ -966,6 +1185,8 @@ PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CU
 PIXEL_THREADS = 1 << 20  # threads of the balanced pass, striding over the chunks (CUDA)
 PASS_MAX_REGISTERS = 80  # (CUDA) register cap of the first two passes, where Warp can set one
 OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
+SCHEDULES = ("warp", "balanced")
+SCHEDULE = "warp"  # rasterize_grid's default schedule
 
 
 def make_raster_workspace(
@@ -995,6 +1216,7 @@ def rasterize_grid(
     *,
     size1: tuple[int, int],
     near: float = 1e-3,
+    schedule: str | None = None,
     direct_pixels: int | None = None,
     large_pixels: int = LARGE_PIXELS,
     workspace: RasterWorkspace | None = None,
@@ -1057,6 +1279,13 @@ def rasterize_grid(
         direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
+    if schedule is None:
+        schedule = SCHEDULE
+    if schedule not in SCHEDULES:
+        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+    for name, value in (("pixel_chunk", pixel_chunk), ("pixel_threads", pixel_threads)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+            raise InvalidValueError(name, f"must be a positive integer, got {value!r}")
     if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
         raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
     sizes: dict[str, int] = {}
@@ -1082,35 +1311,44 @@ def rasterize_grid(
         raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cell_items.shape))
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
-    count_kernel, box_kernel = _pass_kernels(direct_pixels > 0, _register_cap(device, max_registers))
-    wp.launch(
-        count_kernel,
-        dim=tuple(m.shape),
-        inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
-        outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count, out, hits],
-        device=device,
-    )
-    wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
-    # the CPU runs one thread through the whole list (one search); CUDA a fixed grid of chunks
-    chunk, threads = (1 << 62, 1) if device.is_cpu else (PIXEL_CHUNK, PIXEL_THREADS)
-    for name, value in (("pixel_chunk", pixel_chunk), ("pixel_threads", pixel_threads)):
-        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
-            raise InvalidValueError(name, f"must be a positive integer, got {value!r}")
-    chunk = int(pixel_chunk or chunk)
-    threads = int(pixel_threads or threads)
-    wp.launch(
-        box_kernel,
-        dim=threads,
-        inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
-        outputs=[out, hits],
-        device=device,
-    )
+    kernels = _pass_kernels(schedule, direct_pixels > 0, _register_cap(device, max_registers))
+    if schedule == "warp":
+        # whole warps on CUDA (draw_warp_pixels needs every lane); the extra lanes have no cell
+        n_cells = flat_launch_size("cell_keep", tuple(m.shape))
+        threads = n_cells if device.is_cpu else -(-n_cells // 32) * 32
+        wp.launch(
+            kernels[0],
+            dim=threads,
+            inputs=[s, m, float(near), count_hits, int(large_pixels)],
+            outputs=[ws.large, ws.large_count, out, hits],
+            device=device,
+        )
+    else:
+        wp.launch(
+            kernels[0],
+            dim=tuple(m.shape),
+            inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+            outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count, out, hits],
+            device=device,
+        )
+        wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
+        # the CPU runs one thread through the whole list (one search); CUDA a fixed grid of chunks
+        chunk, threads = (1 << 62, 1) if device.is_cpu else (PIXEL_CHUNK, PIXEL_THREADS)
+        chunk = int(pixel_chunk or chunk)
+        threads = int(pixel_threads or threads)
+        wp.launch(
+            kernels[1],
+            dim=threads,
+            inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
+            outputs=[out, hits],
+            device=device,
+        )
     capacity = ws.large.shape[0]
     overflow_threads = 1 if device.is_cpu else min(m.size, OVERFLOW_THREADS)
     wp.launch(
         rasterize_overflow_kernel,
         dim=overflow_threads,
-        inputs=[s, m, float(near), count_hits, ws.cell_items, ws.large_count, capacity, overflow_threads],
+        inputs=[s, m, float(near), count_hits, int(large_pixels), ws.large_count, capacity, overflow_threads],
         outputs=[out, hits],
         device=device,
     )
@@ -1194,7 +1432,7 @@ def resolve_pixels(
     shared = int(attr is not None and attr.shape[0] == 1 and b > 1)
     wp.launch(
         resolve_pixels_kernel,
-        dim=(b, h1, w1),
+        dim=flat_launch_size("keys", (b, h1, w1)),
         inputs=[k, s, d0, attr, shared, n_channels],
         outputs=[out.valid, out.depth, out.corr, out.attributes],
         device=device,
@@ -1241,7 +1479,7 @@ def resolve_source_visibility(
     visible = output(None if out is None else out[1], "out[1]", shape, wp.uint8, device)
     wp.launch(
         resolve_source_visibility_kernel,
-        dim=shape,
+        dim=flat_launch_size("screen", shape),
         inputs=[k, s, d0, m, float(near), float(rtol)],
         outputs=[corr, visible],
         device=device,
