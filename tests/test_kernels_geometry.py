@@ -239,6 +239,16 @@ def test_launch_functions_reject_bad_shapes(device):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
 
 
+def test_flat_launches_reject_index_overflow():
+    """Kernels launched flat unravel a 32-bit index: a grid of 2^31 elements or more is refused
+    by name before anything is allocated or launched."""
+    from anymatch_warp.kernels._host import flat_launch_size
+
+    assert flat_launch_size("keys", (64, 512, 512)) == 64 * 512 * 512
+    with pytest.raises(ShapeError, match="keys.*2\\^31"):
+        flat_launch_size("keys", (2048, 1024, 1024))
+
+
 def test_source_visibility_matches_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
     screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)

@@ -1120,7 +1120,7 @@ class RasterWorkspace:
 
     cell_pixels, cell_ends: (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass
     and their inclusive prefix sum; cell_items: (B, H−1, W−1) int32, bit k: triangle k is in it,
-    bit k + 2: triangle k is left to the overflow pass, bits 4 and up: triangle 0's box pixels.
+    bits 4 and up: triangle 0's box pixels (the three are the balanced schedule's only).
     large: (capacity,) wp.vec4i (view, i, j, k) of the queued large triangles; large_count: (1,) int32.
     """
 
@@ -1193,7 +1193,7 @@ def make_raster_workspace(
     shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, device: Any = None
 ) -> RasterWorkspace:
     """A workspace for grids of ``shape`` (B, H, W) (the ``screen`` of ``rasterize_grid``), queueing
-    up to ``large_capacity`` large triangles per call (0: none; they go to the balanced pass)."""
+    up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them)."""
     if large_capacity < 0:
         raise InvalidValueError("large_capacity", f"must be ≥ 0, got {large_capacity!r}")
     b, h, w = (int(v) for v in shape)
@@ -1229,22 +1229,26 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    Four launches and a scan, with no host synchronisation: one thread per cell sets up its two
-    triangles, draws those whose box has at most ``direct_pixels`` pixels (in int32) and counts
-    the box pixels of the others; a prefix sum lays all those pixels out as one list; a balanced
-    launch tests them in equal chunks per thread, one pixel per iteration, in int32. Triangles
-    whose box exceeds ``large_pixels`` or whose corners span ``SMALL_EXTENT_PX`` or more
-    (surfaces magnified near the camera can span the whole view) are queued instead for a launch
-    with ``RASTER_LANES`` threads each, which test only the rows' spans; those the queue has no
-    room for are drawn in a last launch, which leaves at once when there are none. The result
-    does not depend on who draws what (an atomic min on keys that every pass computes alike),
-    bit for bit.
+    No host synchronisation, two schedules. ``"warp"`` (the default): one launch, one thread per
+    cell, sets up each triangle once, and the 32 lanes of a warp test their triangles' box pixels
+    together, one pixel per lane per round (on the CPU a warp is one thread, which draws its own).
+    ``"balanced"``: one thread per cell sets up its two triangles, draws those whose box has at
+    most ``direct_pixels`` pixels and counts the box pixels of the others; a prefix sum lays all
+    those pixels out as one list; a balanced launch sets each triangle up again and tests the list
+    in equal chunks per thread. Both test in int32. Triangles whose box exceeds ``large_pixels``
+    or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near the camera can span
+    the whole view) are queued instead for a launch with ``RASTER_LANES`` threads each, which test
+    only the rows' spans; if the queue overflows, a last launch draws them all instead (it leaves
+    at once otherwise). The result does not depend on who draws what (an atomic min on keys that
+    every pass computes alike), bit for bit.
 
     Args:
         screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
+        schedule: ``"warp"`` or ``"balanced"`` (default ``SCHEDULE``); ``direct_pixels``,
+            ``pixel_chunk`` and ``pixel_threads`` apply to the balanced one only.
         direct_pixels: bounding-box size (pixels) up to which the counting thread draws a
             triangle itself (0: none, the balanced pass draws them; default ``DIRECT_PIXELS`` on
             CUDA, 0, since any drawing there measured slower, and ``large_pixels`` on the CPU,
@@ -1254,14 +1258,15 @@ def rasterize_grid(
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
             (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
             chunk).
-        max_registers: a CUDA register cap (``__maxnreg__``) for the first two passes, whose
+        max_registers: a CUDA register cap (``__maxnreg__``) for the drawing passes, whose
             kernels are then compiled on first use in modules of their own; 0: the compiler's
             choice; None: ``PASS_MAX_REGISTERS`` on CUDA where Warp can set a cap
             (``cuda_max_registers``, Warp 1.17 or later), else the compiler's choice. The CPU
             ignores it.
 
-        The schedule (``direct_pixels``, ``large_pixels``, ``pixel_chunk``, ``pixel_threads``,
-        ``max_registers``, the workspace's queue capacity) changes the speed only, never the result.
+        The schedule (``schedule``, ``direct_pixels``, ``large_pixels``, ``pixel_chunk``,
+        ``pixel_threads``, ``max_registers``, the workspace's queue capacity) changes the speed
+        only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
