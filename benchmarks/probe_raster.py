@@ -45,7 +45,7 @@ def main() -> None:
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
         reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
-        raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)
+        raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)  # (allocates its buffers)
         print(f"B={b}: box pixels listed {int(ws.cell_ends.numpy()[-1]):,}, queued large triangles "
               f"{int(ws.large_count.numpy()[0]):,} (capacity {ws.large.shape[0]:,}); balanced keys identical "
               f"{np.array_equal(stage.keys.numpy(), reference)}")

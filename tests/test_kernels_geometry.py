@@ -235,6 +235,8 @@ def test_launch_functions_reject_bad_shapes(device):
         raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 4, 4), np.uint8), size1=(4, 4), device=device)
     with pytest.raises(InvalidValueError, match="near"):
         raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
+    with pytest.raises(InvalidValueError, match="schedule"):
+        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), schedule="fast", device=device)
     with pytest.raises(ShapeError, match="out"):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
 

@@ -1118,17 +1118,29 @@ class RasterWorkspace:
     """Scratch buffers of ``rasterize_grid`` for one (B, H, W) grid; a caller that rasterises in a
     loop makes one with ``make_raster_workspace`` and passes it each time (no allocation).
 
-    cell_pixels, cell_ends: (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass
-    and their inclusive prefix sum; cell_items: (B, H−1, W−1) int32, bit k: triangle k is in it,
-    bits 4 and up: triangle 0's box pixels (the three are the balanced schedule's only).
-    large: (capacity,) wp.vec4i (view, i, j, k) of the queued large triangles; large_count: (1,) int32.
+    cells: (B, H−1, W−1), the cell grid it is for. large: (capacity,) wp.vec4i (view, i, j, k) of
+    the queued large triangles; large_count: (1,) int32. The balanced schedule's own, allocated
+    by its first call unless the workspace was made for it: cell_pixels, cell_ends:
+    (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass and their inclusive
+    prefix sum; cell_items: (B, H−1, W−1) int32, bit k: triangle k is in it, bits 4 and up:
+    triangle 0's box pixels.
     """
 
-    cell_pixels: wp.array
-    cell_ends: wp.array
-    cell_items: wp.array
+    cells: tuple[int, int, int]
     large: wp.array
     large_count: wp.array
+    cell_pixels: wp.array | None = None
+    cell_ends: wp.array | None = None
+    cell_items: wp.array | None = None
+
+
+def _allocate_balanced_buffers(ws: RasterWorkspace) -> None:
+    """The balanced schedule's buffers of ``ws``, if it has none yet (20 bytes a cell)."""
+    if ws.cell_items is None:
+        n_cells = int(np.prod(ws.cells))
+        ws.cell_pixels = wp.empty(n_cells, dtype=wp.int64, device=ws.large.device)
+        ws.cell_ends = wp.empty(n_cells, dtype=wp.int64, device=ws.large.device)
+        ws.cell_items = wp.empty(ws.cells, dtype=wp.int32, device=ws.large.device)
 
 
 _CAN_CAP_REGISTERS = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
@@ -1190,24 +1202,27 @@ SCHEDULE = "warp"  # rasterize_grid's default schedule
 
 
 def make_raster_workspace(
-    shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, device: Any = None
+    shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, schedule: str | None = None, device: Any = None
 ) -> RasterWorkspace:
     """A workspace for grids of ``shape`` (B, H, W) (the ``screen`` of ``rasterize_grid``), queueing
-    up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them)."""
+    up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them),
+    with the buffers of ``schedule`` (default ``SCHEDULE``)."""
     if large_capacity < 0:
         raise InvalidValueError("large_capacity", f"must be ≥ 0, got {large_capacity!r}")
     b, h, w = (int(v) for v in shape)
     if b < 1 or h < 2 or w < 2:
         raise ShapeError("shape", "(B, H, W) with B ≥ 1, H, W ≥ 2", shape)
+    if (schedule or SCHEDULE) not in SCHEDULES:
+        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
     device = same_device({}, device)
-    n_cells = b * (h - 1) * (w - 1)
-    return RasterWorkspace(
-        cell_pixels=wp.empty(n_cells, dtype=wp.int64, device=device),
-        cell_ends=wp.empty(n_cells, dtype=wp.int64, device=device),
-        cell_items=wp.empty((b, h - 1, w - 1), dtype=wp.int32, device=device),
+    ws = RasterWorkspace(
+        cells=(b, h - 1, w - 1),
         large=wp.empty(int(large_capacity), dtype=wp.vec4i, device=device),
         large_count=wp.zeros(1, dtype=wp.int32, device=device),
     )
+    if (schedule or SCHEDULE) == "balanced":
+        _allocate_balanced_buffers(ws)
+    return ws
 
 
 def rasterize_grid(
@@ -1310,10 +1325,10 @@ def rasterize_grid(
     if workspace is None:
         workspace = make_raster_workspace(tuple(s.shape), device=device)
     ws = workspace
-    if ws.cell_items.device != device or ws.large.device != device:
-        raise ShapeError("workspace", f"a RasterWorkspace on {device}", f"one on {ws.cell_items.device}")
-    if tuple(ws.cell_items.shape) != tuple(m.shape):
-        raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cell_items.shape))
+    if ws.large.device != device:
+        raise ShapeError("workspace", f"a RasterWorkspace on {device}", f"one on {ws.large.device}")
+    if tuple(ws.cells) != tuple(m.shape):
+        raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cells))
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
     kernels = _pass_kernels(schedule, direct_pixels > 0, _register_cap(device, max_registers))
@@ -1329,6 +1344,7 @@ def rasterize_grid(
             device=device,
         )
     else:
+        _allocate_balanced_buffers(ws)
         wp.launch(
             kernels[0],
             dim=tuple(m.shape),
