@@ -56,8 +56,8 @@ EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _EMPTY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 _TRI_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
 _SHIFT = wp.constant(wp.uint64(32))
+SUBPIXEL_ROUND_UP = (1 << SUBPIXEL_BITS) - 1  # added before a shift: ceil instead of floor
 _SUBPIXEL_BITS = wp.constant(wp.int64(SUBPIXEL_BITS))
-_SUBPIXEL_ROUND_UP = wp.constant(wp.int64((1 << SUBPIXEL_BITS) - 1))
 vec3l = wp.types.vector(length=3, dtype=wp.int64)
 
 
@@ -134,8 +134,9 @@ def perspective_weights(bary: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp
 
 
 @wp.func
-def snap(v: float) -> wp.int64:
-    return wp.int64(wp.round(v * SUBPIXEL_SCALE))
+def snap(v: float) -> int:
+    """v in sub-pixel units, rounded; an int32 inside the guard band (|v| < 2^20 px: < 2^28)."""
+    return int(wp.round(v * SUBPIXEL_SCALE))
 
 
 @wp.func
@@ -171,13 +172,13 @@ class TriangleSetup:
     covered pixel costs one division."""
 
     valid: int
-    ax: wp.int64
-    ay: wp.int64
-    bx: wp.int64
-    by: wp.int64
-    cx: wp.int64
-    cy: wp.int64
-    sign: wp.int64
+    ax: int
+    ay: int
+    bx: int
+    by: int
+    cx: int
+    cy: int
+    sign: int
     boundary_ab: int
     boundary_bc: int
     boundary_ca: int
@@ -232,13 +233,13 @@ def setup_grid_triangle(
     t.by = snap(b[1])
     t.cx = snap(c[0])
     t.cy = snap(c[1])
-    area = edge_function(t.ax, t.ay, t.bx, t.by, t.cx, t.cy)
+    area = edge_function(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy))
     if area == wp.int64(0):
         return t
     # a negatively oriented (mirrored) triangle is tested with every edge function and direction negated
-    t.sign = wp.int64(1)
+    t.sign = 1
     if area < wp.int64(0):
-        t.sign = wp.int64(-1)
+        t.sign = -1
     # which of the edges a→b, b→c, c→a lie on the mesh boundary (the diagonal c→a / b→c never does)
     t.boundary_bc = 0
     t.boundary_ca = 0
@@ -249,10 +250,10 @@ def setup_grid_triangle(
         t.boundary_ab = int(is_boundary_cell(cell_keep, view, i, j + 1))
         t.boundary_bc = int(is_boundary_cell(cell_keep, view, i + 1, j))
     # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact)
-    t.x0 = wp.max(0, int((wp.min(wp.min(t.ax, t.bx), t.cx) + _SUBPIXEL_ROUND_UP) >> _SUBPIXEL_BITS))
-    t.x1 = wp.min(width1 - 1, int(wp.max(wp.max(t.ax, t.bx), t.cx) >> _SUBPIXEL_BITS))
-    t.y0 = wp.max(0, int((wp.min(wp.min(t.ay, t.by), t.cy) + _SUBPIXEL_ROUND_UP) >> _SUBPIXEL_BITS))
-    t.y1 = wp.min(height1 - 1, int(wp.max(wp.max(t.ay, t.by), t.cy) >> _SUBPIXEL_BITS))
+    t.x0 = wp.max(0, (wp.min(wp.min(t.ax, t.bx), t.cx) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
+    t.x1 = wp.min(width1 - 1, wp.max(wp.max(t.ax, t.bx), t.cx) >> SUBPIXEL_BITS)
+    t.y0 = wp.max(0, (wp.min(wp.min(t.ay, t.by), t.cy) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
+    t.y1 = wp.min(height1 - 1, wp.max(wp.max(t.ay, t.by), t.cy) >> SUBPIXEL_BITS)
     if t.x0 > t.x1 or t.y0 > t.y1:
         return t
     # as screen_barycentrics and perspective_weights compute them, with the divisions hoisted
@@ -263,9 +264,9 @@ def setup_grid_triangle(
     t.slope_bc = wp.float64(0.0)
     t.slope_ca = wp.float64(0.0)
     if t.x1 - t.x0 >= NARROW_COLUMNS:  # rows will be narrowed: one division per edge, not per row
-        t.slope_ab = edge_slope(t.ax, t.ay, t.bx, t.by)
-        t.slope_bc = edge_slope(t.bx, t.by, t.cx, t.cy)
-        t.slope_ca = edge_slope(t.cx, t.cy, t.ax, t.ay)
+        t.slope_ab = edge_slope(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by))
+        t.slope_bc = edge_slope(wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy))
+        t.slope_ca = edge_slope(wp.int64(t.cx), wp.int64(t.cy), wp.int64(t.ax), wp.int64(t.ay))
     t.valid = 1
     return t
 
@@ -302,26 +303,28 @@ def edge_values(t: TriangleSetup, px: int, py: int) -> vec3l:
     triangle's inside is > 0."""
     sx = wp.int64(px) << _SUBPIXEL_BITS
     sy = wp.int64(py) << _SUBPIXEL_BITS
-    return t.sign * vec3l(
-        edge_function(t.ax, t.ay, t.bx, t.by, sx, sy),
-        edge_function(t.bx, t.by, t.cx, t.cy, sx, sy),
-        edge_function(t.cx, t.cy, t.ax, t.ay, sx, sy),
-    )
+    ax = wp.int64(t.ax)
+    ay = wp.int64(t.ay)
+    bx = wp.int64(t.bx)
+    by = wp.int64(t.by)
+    cx = wp.int64(t.cx)
+    cy = wp.int64(t.cy)
+    return wp.int64(t.sign) * vec3l(edge_function(ax, ay, bx, by, sx, sy), edge_function(bx, by, cx, cy, sx, sy), edge_function(cx, cy, ax, ay, sx, sy))
 
 
 @wp.func
 def edge_column_steps(t: TriangleSetup) -> vec3l:
     """How ``edge_values`` changes from one pixel to the next on the right (exact integers)."""
-    return t.sign * vec3l(t.ay - t.by, t.by - t.cy, t.cy - t.ay) * wp.int64(SUBPIXEL_SCALE)
+    return wp.int64(t.sign * int(SUBPIXEL_SCALE)) * vec3l(wp.int64(t.ay - t.by), wp.int64(t.by - t.cy), wp.int64(t.cy - t.ay))
 
 
 @wp.func
 def edge_ties(t: TriangleSetup) -> wp.vec3i:
     """Per edge, whether a sample exactly on it is inside (``edge_includes`` with w = 0)."""
     return wp.vec3i(
-        int(edge_includes(wp.int64(0), t.sign * (t.bx - t.ax), t.sign * (t.by - t.ay), t.boundary_ab != 0)),
-        int(edge_includes(wp.int64(0), t.sign * (t.cx - t.bx), t.sign * (t.cy - t.by), t.boundary_bc != 0)),
-        int(edge_includes(wp.int64(0), t.sign * (t.ax - t.cx), t.sign * (t.ay - t.cy), t.boundary_ca != 0)),
+        int(edge_includes(wp.int64(0), wp.int64(t.sign * (t.bx - t.ax)), wp.int64(t.sign * (t.by - t.ay)), t.boundary_ab != 0)),
+        int(edge_includes(wp.int64(0), wp.int64(t.sign * (t.cx - t.bx)), wp.int64(t.sign * (t.cy - t.by)), t.boundary_bc != 0)),
+        int(edge_includes(wp.int64(0), wp.int64(t.sign * (t.ax - t.cx)), wp.int64(t.sign * (t.ay - t.cy)), t.boundary_ca != 0)),
     )
 
 
@@ -405,9 +408,16 @@ def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
         return wp.vec2i(t.x0, t.x1)
     sy = wp.int64(py) << _SUBPIXEL_BITS
     span = wp.vec2d(wp.float64(t.x0), wp.float64(t.x1))
-    span = clip_row_to_edge(span, t.sign, t.ax, t.ay, t.bx, t.by, t.slope_ab, sy)
-    span = clip_row_to_edge(span, t.sign, t.bx, t.by, t.cx, t.cy, t.slope_bc, sy)
-    span = clip_row_to_edge(span, t.sign, t.cx, t.cy, t.ax, t.ay, t.slope_ca, sy)
+    sg = wp.int64(t.sign)
+    ax = wp.int64(t.ax)
+    ay = wp.int64(t.ay)
+    bx = wp.int64(t.bx)
+    by = wp.int64(t.by)
+    cx = wp.int64(t.cx)
+    cy = wp.int64(t.cy)
+    span = clip_row_to_edge(span, sg, ax, ay, bx, by, t.slope_ab, sy)
+    span = clip_row_to_edge(span, sg, bx, by, cx, cy, t.slope_bc, sy)
+    span = clip_row_to_edge(span, sg, cx, cy, ax, ay, t.slope_ca, sy)
     return wp.vec2i(wp.max(t.x0, int(wp.ceil(span[0]))), wp.min(t.x1, int(wp.floor(span[1]))))
 
 
@@ -453,7 +463,7 @@ class PixelSetup:
 def fits_pixel_pass(t: TriangleSetup) -> bool:
     """Whether the triangle's snapped corners span less than ``SMALL_EXTENT_PX`` in x and in y:
     then every edge value over its box fits in an int32 (|E| ≤ 2·(2^14)² = 2^29)."""
-    lim = wp.int64(SMALL_EXTENT_PX * (1 << SUBPIXEL_BITS))
+    lim = SMALL_EXTENT_PX * (1 << SUBPIXEL_BITS)
     span_x = wp.max(wp.max(t.ax, t.bx), t.cx) - wp.min(wp.min(t.ax, t.bx), t.cx)
     span_y = wp.max(wp.max(t.ay, t.by), t.cy) - wp.min(wp.min(t.ay, t.by), t.cy)
     return span_x < lim and span_y < lim
@@ -461,15 +471,24 @@ def fits_pixel_pass(t: TriangleSetup) -> bool:
 
 @wp.func
 def pixel_setup(t: TriangleSetup) -> PixelSetup:
-    """``PixelSetup`` of a triangle that ``fits_pixel_pass`` (exact: integer values, as
-    ``edge_values``)."""
+    """``PixelSetup`` of a triangle that ``fits_pixel_pass``: the values of ``edge_values``
+    exactly, computed in int32 from the corners relative to the box's first pixel (they lie
+    within SMALL_EXTENT_PX + 1 px of it, so every product is below 2^29)."""
     p = PixelSetup()
-    e = edge_values(t, t.x0, t.y0)
-    p.at_box = wp.vec3i(int(e[0]), int(e[1]), int(e[2]))
-    sx = edge_column_steps(t)
-    p.step_x = wp.vec3i(int(sx[0]), int(sx[1]), int(sx[2]))
-    step = wp.int64(SUBPIXEL_SCALE)
-    p.step_y = wp.vec3i(int(t.sign * (t.bx - t.ax) * step), int(t.sign * (t.cx - t.bx) * step), int(t.sign * (t.ax - t.cx) * step))
+    bx0 = t.x0 << SUBPIXEL_BITS
+    by0 = t.y0 << SUBPIXEL_BITS
+    ax = t.ax - bx0
+    ay = t.ay - by0
+    bx = t.bx - bx0
+    by = t.by - by0
+    cx = t.cx - bx0
+    cy = t.cy - by0
+    sign = t.sign
+    # edge_function(a, b, p) at p = the box's first pixel, (0, 0) here
+    p.at_box = sign * wp.vec3i(ax * (by - ay) - ay * (bx - ax), bx * (cy - by) - by * (cx - bx), cx * (ay - cy) - cy * (ax - cx))
+    scale = int(SUBPIXEL_SCALE)
+    p.step_x = (sign * scale) * wp.vec3i(ay - by, by - cy, cy - ay)
+    p.step_y = (sign * scale) * wp.vec3i(bx - ax, cx - bx, ax - cx)
     ties = edge_ties(t)
     p.ties = ties[0] | (ties[1] << 1) | (ties[2] << 2)
     p.x0 = t.x0
@@ -880,30 +899,14 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
         view = vij[0]
         i = vij[1]
         j = vij[2]
-        drawn = False
-        if view < cell_keep.shape[0]:
-            drawn = cell_keep[view, i, j] != wp.uint8(0)
-        p00 = wp.vec3()
-        p01 = wp.vec3()
-        p10 = wp.vec3()
-        p11 = wp.vec3()
-        if drawn:
-            p00 = screen[view, i, j]
-            p01 = screen[view, i, j + 1]
-            p10 = screen[view, i + 1, j]
-            p11 = screen[view, i + 1, j + 1]
-        width = screen.shape[2]
+        in_grid = view < cell_keep.shape[0]
         for k in range(2):
             n = int(0)
             p = PixelSetup()
-            if drawn:
-                # grid_triangle_rows/cols's order: k = 0: p00, p01, p10; k = 1: p01, p11, p10
-                a = p00
-                b = p01
-                if k == 1:
-                    a = p01
-                    b = p11
-                t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+            if in_grid:
+                # each triangle reads its corners (the second read hits the cache): holding the
+                # cell's four across the first triangle's drawing would cost registers
+                t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
                 if t.valid != 0:
                     pixels = box_pixels(t)
                     if pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
