@@ -18,14 +18,15 @@ The nearest surface wins by a 64-bit ``atomic_min`` on ``(float bits of z ≪ 32
 floats order like their bits, and the triangle id breaks ties, so the result is deterministic
 whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
-in its own thread lets the lanes of a warp walk different triangles, rows and pixels, so the warp
-runs their paths one after another. Instead, one thread per cell sets up its two triangles and
-counts their box pixels (it can also draw at once those whose box has a few pixels,
-``direct_pixels``; on an H100 that was slower), a prefix sum lays those pixels out as one list,
-and a balanced launch tests that list in a flat loop, one pixel per lane per iteration. Both
-draw in int32, for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles
-are queued for a launch that gives each one many threads, and those threads test only the rows'
-spans.
+in its own thread lets the lanes of a warp walk boxes of different sizes, so the warp runs their
+paths one after another. The default schedule (``"warp"``) keeps one thread per cell, sets each
+triangle up once, and lets the 32 lanes of a warp pool their triangles' box pixels: each round,
+every lane tests one pixel of the pool, reading its triangle's set-up from the lane that made it
+(register shuffles), so a warp runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. The
+other (``"balanced"``) counts the box pixels per cell, lays them out as one list by a prefix sum
+and tests that list in a second launch, which sets each triangle up again. Both draw in int32,
+for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a
+launch that gives each one many threads, and those threads test only the rows' spans.
 """
 
 from __future__ import annotations
