@@ -33,11 +33,11 @@ fi
 # `tee | head` pipe would end tee, and the log, when head has its lines)
 if [ "$what" = raster ]; then
   # the shortest lease worth having (two to three minutes): the rasteriser's A/B and sweep at B = 64,
-  # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cpu and cuda:0
+  # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cuda:0 and the CPU=CUDA test
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
-  timeout 200 python -m pytest -q -p no:cacheprovider tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
+  timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log
