@@ -69,7 +69,7 @@ def main() -> None:
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, schedule) of every configuration whose keys were identical
         print(f"  {'schedule':>9} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
-        caps = (None,) if d.is_cpu else (None, 0, 48, 64, 96, 128)
+        caps = (None,) if d.is_cpu else (None, 0, 64, 96)
         configs = [("warp", large, None) for large in (64, 128, 512, 1024, 4096)] + [("warp", 256, regs) for regs in caps]
         if not d.is_cpu:
             configs += [("balanced", 256, regs) for regs in (0, 80)]
