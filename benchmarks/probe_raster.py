@@ -7,7 +7,7 @@ only reads each cell's corners, and a device-wide fill of the keys.
 
     PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64]
 
-Both schedules (``warp``, the default, and ``balanced``) are timed on the same inputs and checked
+Both schedules (``balanced``, the default, and ``warp``) are timed on the same inputs and checked
 for identical keys, an A/B on one card.
 """
 
@@ -44,11 +44,11 @@ def main() -> None:
         stage.run()
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
-        reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
-        raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)  # (allocates its buffers)
-        print(f"B={b}: box pixels listed {int(ws.cell_ends.numpy()[-1]):,}, queued large triangles "
-              f"{int(ws.large_count.numpy()[0]):,} (capacity {ws.large.shape[0]:,}); balanced keys identical "
-              f"{np.array_equal(stage.keys.numpy(), reference)}")
+        reference = raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call).numpy()
+        listed = int(ws.cell_ends.numpy()[-1])
+        raster.rasterize_grid(stage.screen, stage.cells, schedule="warp", **call)
+        print(f"B={b}: box pixels listed {listed:,}, queued large triangles {int(ws.large_count.numpy()[0]):,} "
+              f"(capacity {ws.large.shape[0]:,}); warp schedule's keys identical {np.array_equal(stage.keys.numpy(), reference)}")
         for schedule in raster.SCHEDULES:
             for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
                 with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
@@ -61,7 +61,7 @@ def main() -> None:
             ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
             ("floor: fill the keys", lambda: stage.keys.fill_(raster.EMPTY_KEY)),
             ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
-            ("schedule balanced, its defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call)),
+            ("schedule warp, its defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule="warp", **call)),
         ]
         timed = {}
         for name, fn in rows:

@@ -16,7 +16,7 @@ from typing import Any
 import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
-from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
+from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -28,9 +28,8 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 @wp.func
 def view_row_col(index: int, rows: int, cols: int) -> wp.vec3i:
-    """(view, row, column) of ``index`` into a (B, rows, cols) grid flattened row-major, in int32:
-    a 3-D ``wp.tid()`` unravels its launch index with 64-bit divisions, long software routines on
-    a GPU, so the hottest kernels launch flat and call this."""
+    """(view, row, column) of ``index`` into a (B, rows, cols) grid flattened row-major, in int32,
+    for a kernel launched flat (the rasteriser's warp schedule, whose lanes must be whole warps)."""
     per_view = rows * cols
     view = index // per_view
     rest = index - view * per_view
@@ -163,11 +162,8 @@ def grid_from_relative_depth_kernel(
     # perturb → project → cull fused, one thread per vertex: the depth is written once and never
     # read back; the cell at the vertex's lower right recomputes its three other corners' depths
     # (the relative depth, shared by all views, stays in cache), so each view moves 17 bytes a
-    # vertex instead of the three launches' 25. A flat launch over (B, H, W).
-    vyx = view_row_col(wp.tid(), out_depth.shape[1], out_depth.shape[2])
-    view = vyx[0]
-    y = vyx[1]
-    x = vyx[2]
+    # vertex instead of the three launches' 25.
+    view, y, x = wp.tid()
     src = view * (1 - shared)
     a = alpha[view]
     b = beta[view]
@@ -389,7 +385,7 @@ def grid_from_relative_depth(
     alpha_w, beta_w, k0, t01, k1 = arrays
     wp.launch(
         grid_from_relative_depth_kernel,
-        dim=flat_launch_size("depth_rel", shape),
+        dim=shape,
         inputs=[d, int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w, float(eps), k0, t01, k1, float(rtol)],
         outputs=[depth0, screen, cells],
         device=device,

@@ -19,12 +19,13 @@ floats order like their bits, and the triangle id breaks ties, so the result is 
 whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
 in its own thread lets the lanes of a warp walk boxes of different sizes, so the warp runs their
-paths one after another. The default schedule (``"warp"``) keeps one thread per cell, sets each
-triangle up once, and lets the 32 lanes of a warp pool their triangles' box pixels: each round,
-every lane tests one pixel of the pool, reading its triangle's set-up from the lane that made it
-(register shuffles), so a warp runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. The
-other (``"balanced"``) counts the box pixels per cell, lays them out as one list by a prefix sum
-and tests that list in a second launch, which sets each triangle up again. Both draw in int32,
+paths one after another. The default schedule (``"balanced"``) has one thread per cell count its
+triangles' box pixels, lays them out as one list by a prefix sum, and tests that list in a second
+launch, in equal chunks per thread, which sets each triangle up again. The other (``"warp"``, not
+yet timed on a GPU) keeps one thread per cell, sets each triangle up once, and lets the 32 lanes
+of a warp pool their triangles' box pixels: each round, every lane tests one pixel of the pool,
+reading its triangle's set-up from the lane that made it (register shuffles), so a warp runs
+⌈pooled pixels / 32⌉ rounds rather than its largest box. Both draw in int32,
 for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a
 launch that gives each one many threads, and those threads test only the rows' spans.
 """
@@ -1012,10 +1013,7 @@ def resolve_pixels_kernel(
     out_corr: wp.array3d(dtype=wp.vec2),
     out_attributes: wp.array4d(dtype=float),
 ):
-    vyx = view_row_col(wp.tid(), keys.shape[1], keys.shape[2])  # a flat launch over (B, H1, W1)
-    view = vyx[0]
-    y = vyx[1]
-    x = vyx[2]
+    view, y, x = wp.tid()
     key = keys[view, y, x]
     if key == _EMPTY:
         out_valid[view, y, x] = wp.uint8(0)
@@ -1068,10 +1066,7 @@ def resolve_source_visibility_kernel(
     out_corr: wp.array3d(dtype=wp.vec2),
     out_visible: wp.array3d(dtype=wp.uint8),
 ):
-    vyx = view_row_col(wp.tid(), screen.shape[1], screen.shape[2])  # a flat launch over (B, H, W)
-    view = vyx[0]
-    y = vyx[1]
-    x = vyx[2]
+    view, y, x = wp.tid()
     s = screen[view, y, x]
     out_visible[view, y, x] = wp.uint8(0)
     if depth0[view, y, x] <= 0.0 or s[2] < near:
@@ -1202,7 +1197,9 @@ PIXEL_THREADS = 1 << 20  # threads of the balanced pass, striding over the chunk
 PASS_MAX_REGISTERS = 80  # (CUDA) register cap of the first two passes, where Warp can set one
 OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
 SCHEDULES = ("warp", "balanced")
-SCHEDULE = "warp"  # rasterize_grid's default schedule
+# rasterize_grid's default schedule: "balanced", the one timed on a GPU (docs/PERFORMANCE.md);
+# "warp" is tested on the CPU (where a warp is one lane) and compiles for CUDA, but is untimed there
+SCHEDULE = "balanced"
 
 
 def make_raster_workspace(
@@ -1248,13 +1245,13 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    No host synchronisation, two schedules. ``"warp"`` (the default): one launch, one thread per
-    cell, sets up each triangle once, and the 32 lanes of a warp test their triangles' box pixels
-    together, one pixel per lane per round (on the CPU a warp is one thread, which draws its own).
-    ``"balanced"``: one thread per cell sets up its two triangles, draws those whose box has at
-    most ``direct_pixels`` pixels and counts the box pixels of the others; a prefix sum lays all
-    those pixels out as one list; a balanced launch sets each triangle up again and tests the list
-    in equal chunks per thread. Both test in int32. Triangles whose box exceeds ``large_pixels``
+    No host synchronisation, two schedules. ``"balanced"`` (the default): one thread per cell
+    sets up its two triangles, draws those whose box has at most ``direct_pixels`` pixels and
+    counts the box pixels of the others; a prefix sum lays all those pixels out as one list; a
+    balanced launch sets each triangle up again and tests the list in equal chunks per thread.
+    ``"warp"`` (untimed on a GPU so far): one launch, one thread per cell, sets up each triangle
+    once, and the 32 lanes of a warp test their triangles' box pixels together, one pixel per
+    lane per round (on the CPU a warp is one thread, which draws its own). Both test in int32. Triangles whose box exceeds ``large_pixels``
     or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near the camera can span
     the whole view) are queued instead for a launch with ``RASTER_LANES`` threads each, which test
     only the rows' spans; if the queue overflows, a last launch draws them all instead (it leaves
@@ -1457,7 +1454,7 @@ def resolve_pixels(
     shared = int(attr is not None and attr.shape[0] == 1 and b > 1)
     wp.launch(
         resolve_pixels_kernel,
-        dim=flat_launch_size("keys", (b, h1, w1)),
+        dim=(b, h1, w1),
         inputs=[k, s, d0, attr, shared, n_channels],
         outputs=[out.valid, out.depth, out.corr, out.attributes],
         device=device,
@@ -1504,7 +1501,7 @@ def resolve_source_visibility(
     visible = output(None if out is None else out[1], "out[1]", shape, wp.uint8, device)
     wp.launch(
         resolve_source_visibility_kernel,
-        dim=flat_launch_size("screen", shape),
+        dim=shape,
         inputs=[k, s, d0, m, float(near), float(rtol)],
         outputs=[corr, visible],
         device=device,
