@@ -36,10 +36,10 @@ if [ "$what" = raster ]; then
   # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cuda:0 and the CPU=CUDA test
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
-  # an A/B of the whole stage on the same card: an older anymatch_warp package, if carried as
-  # .device/old/anymatch_warp (e.g. `git worktree add` of a commit, its package copied there)
-  if [ -d .device/old/anymatch_warp ]; then
-    PYTHONPATH=$PWD/.device/old:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_old.txt" | tail -7
+  # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
+  # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)
+  if [ -d .device/alt/anymatch_warp ]; then
+    PYTHONPATH=$PWD/.device/alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_alt.txt" | tail -7
   fi
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
