@@ -708,6 +708,16 @@ def draw_warp_pixels(
         base += lanes
 
 
+@wp.func
+def queue_large_triangle(large: wp.array(dtype=wp.vec4i), large_count: wp.array(dtype=wp.int32), view: int, i: int, j: int, k: int):
+    """Queue triangle k of cell (i, j) of ``view`` for ``rasterize_large_kernel`` if the queue has
+    room; ``large_count`` counts every triangle offered, so a count above the capacity tells the
+    later launches that the queue overflowed."""
+    slot = wp.atomic_add(large_count, 0, 1)
+    if slot < large.shape[0]:
+        large[slot] = wp.vec4i(view, i, j, k)
+
+
 def _kernel_options(module: Any, max_registers: int | None) -> dict:
     """wp.kernel options of a pass's kernel: in this module, or (``module="unique"``, for a CUDA
     register cap) in a module of its own with this module's options."""
@@ -780,10 +790,8 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
                             items = items | (int(pixels) << 4)
                         n += pixels
                         items = items | (1 << k)
-                    else:  # queued (out_large_count counts every one, queued or not)
-                        slot = wp.atomic_add(out_large_count, 0, 1)
-                        if slot < out_large.shape[0]:
-                            out_large[slot] = wp.vec4i(view, i, j, k)
+                    else:
+                        queue_large_triangle(out_large, out_large_count, view, i, j, k)
         out_cell_pixels[cell] = n
         out_cell_items[view, i, j] = items
 
@@ -915,9 +923,7 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
                         n = int(pixels)
                         p = pixel_setup(t)
                     else:
-                        slot = wp.atomic_add(out_large_count, 0, 1)
-                        if slot < out_large.shape[0]:
-                            out_large[slot] = wp.vec4i(view, i, j, k)
+                        queue_large_triangle(out_large, out_large_count, view, i, j, k)
             draw_warp_pixels(p, n, view, count_hits, out_keys, out_hits)
 
     _name_variant(rasterize_cells_kernel, "rasterize_cells_kernel", max_registers)
