@@ -355,6 +355,20 @@ def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, mo
     assert launched[: len(expected)] == list(expected)
 
 
+def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels(device, rng):
+    """A triangle too large for the pixel passes is queued even when the counting thread could
+    draw it (direct_pixels > large_pixels), so when the queue overflows, the overflow launch,
+    which draws every such triangle, draws none a second time: the hits stay the fill rule's."""
+    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    ws = raster.make_raster_workspace(screen.shape, large_capacity=1, device=device)
+    hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
+    raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=1 << 20, large_pixels=4, workspace=ws,
+                          device=device, out_hits=hits)
+    assert int(ws.large_count.numpy()[0]) > 1  # the queue overflowed
+    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(hits.numpy(), ref_hits)
+
+
 @pytest.mark.parametrize("max_registers", [None, 0, 64])
 def test_warp_schedule_matches_the_balanced_schedule(device, rng, max_registers):
     """The one-pass schedule (a warp's lanes pool their triangles' box pixels), with or without a

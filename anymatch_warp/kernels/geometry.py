@@ -27,17 +27,6 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 
 @wp.func
-def view_row_col(index: int, rows: int, cols: int) -> wp.vec3i:
-    """(view, row, column) of ``index`` into a (B, rows, cols) grid flattened row-major, in int32,
-    for a kernel launched flat (the rasteriser's warp schedule, whose lanes must be whole warps)."""
-    per_view = rows * cols
-    view = index // per_view
-    rest = index - view * per_view
-    row = rest // cols
-    return wp.vec3i(view, row, rest - row * cols)
-
-
-@wp.func
 def perturb_depth_value(depth_rel: float, alpha: float, beta: float, eps: float) -> float:
     """Paper eq. 1: D = 1 / (α·(1/D_r) + β + ε); 0 (no value) stays 0."""
     if depth_rel <= 0.0:

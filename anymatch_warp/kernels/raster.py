@@ -42,7 +42,6 @@ import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
-from anymatch_warp.kernels.geometry import view_row_col
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -83,6 +82,18 @@ def grid_triangle_rows(i: int, k: int) -> wp.vec3i:
 def grid_triangle_cols(j: int, k: int) -> wp.vec3i:
     """Columns of corners a, b, c of triangle k of cell (i, j), in the module's order."""
     return wp.vec3i(j + k, j + 1, j)
+
+
+@wp.func
+def view_row_col(index: int, rows: int, cols: int) -> wp.vec3i:
+    """(view, row, column) of ``index`` into a (B, rows, cols) grid flattened row-major, in int32,
+    for a kernel launched flat (the warp schedule, whose lanes must be whole warps, and the
+    overflow launch's threads striding over the cells)."""
+    per_view = rows * cols
+    view = index // per_view
+    rest = index - view * per_view
+    row = rest // cols
+    return wp.vec3i(view, row, rest - row * cols)
 
 
 @wp.func
@@ -472,6 +483,14 @@ def fits_pixel_pass(t: TriangleSetup) -> bool:
 
 
 @wp.func
+def is_pixel_pass_triangle(t: TriangleSetup, large_pixels: int) -> bool:
+    """Whether a valid triangle is drawn box pixel by box pixel (its box has at most
+    ``large_pixels`` pixels and it ``fits_pixel_pass``); every other one is queued, or drawn by
+    the overflow launch when the queue overflows, which tells them apart by this test."""
+    return box_pixels(t) <= wp.int64(large_pixels) and fits_pixel_pass(t)
+
+
+@wp.func
 def pixel_setup(t: TriangleSetup) -> PixelSetup:
     """``PixelSetup`` of a triangle that ``fits_pixel_pass``: the values of ``edge_values``
     exactly, computed in int32 from the corners relative to the box's first pixel (they lie
@@ -675,36 +694,27 @@ def draw_warp_pixels(
                 owner += step
             step = step >> 1
         local = item - warp_read_int(starts, owner)
-        e0 = warp_read_int(p.at_box[0], owner)
-        e1 = warp_read_int(p.at_box[1], owner)
-        e2 = warp_read_int(p.at_box[2], owner)
-        sx0 = warp_read_int(p.step_x[0], owner)
-        sx1 = warp_read_int(p.step_x[1], owner)
-        sx2 = warp_read_int(p.step_x[2], owner)
-        sy0 = warp_read_int(p.step_y[0], owner)
-        sy1 = warp_read_int(p.step_y[1], owner)
-        sy2 = warp_read_int(p.step_y[2], owner)
+        q = PixelSetup()  # the owner's triangle
+        q.at_box = wp.vec3i(warp_read_int(p.at_box[0], owner), warp_read_int(p.at_box[1], owner), warp_read_int(p.at_box[2], owner))
+        q.step_x = wp.vec3i(warp_read_int(p.step_x[0], owner), warp_read_int(p.step_x[1], owner), warp_read_int(p.step_x[2], owner))
+        q.step_y = wp.vec3i(warp_read_int(p.step_y[0], owner), warp_read_int(p.step_y[1], owner), warp_read_int(p.step_y[2], owner))
         owner_shape = warp_read_int(shape, owner)
-        x0 = warp_read_int(p.x0, owner)
-        y0 = warp_read_int(p.y0, owner)
-        origin = wp.vec2(warp_read_float(p.origin[0], owner), warp_read_float(p.origin[1], owner))
-        inv_depth = wp.vec3(
+        q.ties = owner_shape & 7
+        q.x0 = warp_read_int(p.x0, owner)
+        q.y0 = warp_read_int(p.y0, owner)
+        q.origin = wp.vec2(warp_read_float(p.origin[0], owner), warp_read_float(p.origin[1], owner))
+        q.inv_depth = wp.vec3(
             warp_read_float(p.inv_depth[0], owner), warp_read_float(p.inv_depth[1], owner), warp_read_float(p.inv_depth[2], owner)
         )
-        owner_tri = warp_read_int(tri, owner)
+        q.tri = wp.uint64(warp_read_int(tri, owner))
         owner_view = warp_read_int(view, owner)
         if item < total:
             box_width = owner_shape >> 3
-            dy = local // box_width
-            dx = local - dy * box_width
-            # as covers_pixel
-            e0 += sx0 * dx + sy0 * dy
-            e1 += sx1 * dx + sy1 * dy
-            e2 += sx2 * dx + sy2 * dy
-            if (e0 > 0 or (e0 == 0 and (owner_shape & 1) != 0)) and (e1 > 0 or (e1 == 0 and (owner_shape & 2) != 0)) and (
-                e2 > 0 or (e2 == 0 and (owner_shape & 4) != 0)
-            ):
-                offer_depth(origin, inv_depth, wp.uint64(owner_tri), owner_view, x0 + dx, y0 + dy, count_hits, out_keys, out_hits)
+            row = local // box_width
+            px = q.x0 + local - row * box_width
+            py = q.y0 + row
+            if covers_pixel(q, px, py):
+                offer_depth(q.origin, q.inv_depth, q.tri, owner_view, px, py, count_hits, out_keys, out_hits)
         base += lanes
 
 
@@ -779,19 +789,20 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
                     b = p11
                 t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
                 if t.valid != 0:
-                    pixels = box_pixels(t)
-                    draw_now = False
-                    if wp.static(draw):  # the counting kernel has no drawing code at all
-                        draw_now = pixels <= wp.int64(direct_pixels) and fits_pixel_pass(t)
-                    if draw_now:
-                        draw_box_pixels(t, view, count_hits, out_keys, out_hits)
-                    elif pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
-                        if k == 0:
-                            items = items | (int(pixels) << 4)
-                        n += pixels
-                        items = items | (1 << k)
-                    else:
+                    if not is_pixel_pass_triangle(t, large_pixels):
                         queue_large_triangle(out_large, out_large_count, view, i, j, k)
+                    else:
+                        pixels = box_pixels(t)
+                        draw_now = False
+                        if wp.static(draw):  # the counting kernel has no drawing code at all
+                            draw_now = pixels <= wp.int64(direct_pixels)
+                        if draw_now:
+                            draw_box_pixels(t, view, count_hits, out_keys, out_hits)
+                        else:
+                            if k == 0:
+                                items = items | (int(pixels) << 4)
+                            n += pixels
+                            items = items | (1 << k)
         out_cell_pixels[cell] = n
         out_cell_items[view, i, j] = items
 
@@ -918,9 +929,8 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
                 # cell's four across the first triangle's drawing would cost registers
                 t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
                 if t.valid != 0:
-                    pixels = box_pixels(t)
-                    if pixels <= wp.int64(large_pixels) and fits_pixel_pass(t):
-                        n = int(pixels)
+                    if is_pixel_pass_triangle(t, large_pixels):
+                        n = int(box_pixels(t))
                         p = pixel_setup(t)
                     else:
                         queue_large_triangle(out_large, out_large_count, view, i, j, k)
@@ -984,17 +994,12 @@ def rasterize_overflow_kernel(
     # 0.24 ms at B = 64, 512² on an H100 to find nothing).
     if large_count[0] <= capacity:
         return
-    rows = cell_keep.shape[1]
-    cols = cell_keep.shape[2]
-    per_view = rows * cols
-    for cell in range(wp.tid(), cell_keep.shape[0] * per_view, n_threads):
-        view = cell // per_view
-        i = (cell - view * per_view) // cols
-        j = cell - view * per_view - i * cols
+    for cell in range(wp.tid(), cell_keep.shape[0] * cell_keep.shape[1] * cell_keep.shape[2], n_threads):
+        vij = view_row_col(cell, cell_keep.shape[1], cell_keep.shape[2])
         for k in range(2):
-            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-            if t.valid != 0 and not (box_pixels(t) <= wp.int64(large_pixels) and fits_pixel_pass(t)):
-                draw_triangle_rows(t, view, t.y0, 1, count_hits, out_keys, out_hits)
+            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], vij[0], vij[1], vij[2], k)
+            if t.valid != 0 and not is_pixel_pass_triangle(t, large_pixels):
+                draw_triangle_rows(t, vij[0], t.y0, 1, count_hits, out_keys, out_hits)
 
 
 @wp.func
@@ -1208,6 +1213,15 @@ SCHEDULES = ("warp", "balanced")
 SCHEDULE = "balanced"
 
 
+def _checked_schedule(schedule: str | None) -> str:
+    """``schedule``, or ``SCHEDULE`` for None; an InvalidValueError for an unknown one."""
+    if schedule is None:
+        return SCHEDULE
+    if schedule not in SCHEDULES:
+        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+    return schedule
+
+
 def make_raster_workspace(
     shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, schedule: str | None = None, device: Any = None
 ) -> RasterWorkspace:
@@ -1219,15 +1233,14 @@ def make_raster_workspace(
     b, h, w = (int(v) for v in shape)
     if b < 1 or h < 2 or w < 2:
         raise ShapeError("shape", "(B, H, W) with B ≥ 1, H, W ≥ 2", shape)
-    if (schedule or SCHEDULE) not in SCHEDULES:
-        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+    schedule = _checked_schedule(schedule)
     device = same_device({}, device)
     ws = RasterWorkspace(
         cells=(b, h - 1, w - 1),
         large=wp.empty(int(large_capacity), dtype=wp.vec4i, device=device),
         large_count=wp.zeros(1, dtype=wp.int32, device=device),
     )
-    if (schedule or SCHEDULE) == "balanced":
+    if schedule == "balanced":
         _allocate_balanced_buffers(ws)
     return ws
 
@@ -1306,10 +1319,7 @@ def rasterize_grid(
         direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
-    if schedule is None:
-        schedule = SCHEDULE
-    if schedule not in SCHEDULES:
-        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+    schedule = _checked_schedule(schedule)
     for name, value in (("pixel_chunk", pixel_chunk), ("pixel_threads", pixel_threads)):
         if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
             raise InvalidValueError(name, f"must be a positive integer, got {value!r}")
