@@ -6,7 +6,7 @@
 #   the Warp-kernel tests, the CPU/CUDA bit check, 512² geometry, the event benchmark, the
 #   rasteriser probe and the render job)
 #   bash benchmarks/gpu_session.sh raster   (about two minutes: the rasteriser probe at B = 64, the
-#   stage per kernel, the CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
+#   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -36,6 +36,7 @@ if [ "$what" = raster ]; then
   # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cuda:0 and the CPU=CUDA test
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
   # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)
   if [ -d .device/alt/anymatch_warp ]; then

@@ -1,0 +1,142 @@
+"""Where the stage's three non-rasteriser launches lose time (a CUDA diagnostic, not a benchmark
+table): each of grid_from_relative_depth, resolve_pixels and resolve_source_visibility against a
+kernel that moves the same bytes in the same launch shape and does no arithmetic, in a 3-D launch
+(what the stage uses: ``wp.tid()`` unravels a 64-bit index) and in a flat one (one int32 index,
+unravelled with two int32 divisions); and the card's device-to-device copy rate.
+
+    PYTHONPATH=.:benchmarks python benchmarks/probe_stage.py [--views 64] [--size 512]
+
+Read a row as: kernel ≫ its 3-D floor → the arithmetic or the gathers cost; 3-D floor ≫ flat
+floor → the launch's index arithmetic costs; floor ≈ bytes / copy rate → the launch is as fast
+as its bytes allow.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import warp as wp
+
+from anymatch_warp.kernels import raster
+from bench_geometry import WarpStage, make_inputs, time_it
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
+                  out_cells: wp.array3d(dtype=wp.uint8)):
+    view, y, x = wp.tid()
+    d = depth_rel[0, y, x]
+    out_depth[view, y, x] = d
+    out_screen[view, y, x] = wp.vec3(d, d, d)
+    if y < out_cells.shape[1] and x < out_cells.shape[2]:
+        out_cells[view, y, x] = wp.uint8(d > 0.5)
+
+
+@wp.kernel
+def grid_floor_flat(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
+                    out_cells: wp.array3d(dtype=wp.uint8)):
+    index = wp.tid()
+    rows = out_depth.shape[1]
+    cols = out_depth.shape[2]
+    if index >= out_depth.shape[0] * rows * cols:
+        return
+    vij = raster.view_row_col(index, rows, cols)
+    view, y, x = vij[0], vij[1], vij[2]
+    d = depth_rel[0, y, x]
+    out_depth[view, y, x] = d
+    out_screen[view, y, x] = wp.vec3(d, d, d)
+    if y < out_cells.shape[1] and x < out_cells.shape[2]:
+        out_cells[view, y, x] = wp.uint8(d > 0.5)
+
+
+@wp.kernel
+def resolve_floor_3d(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
+                     out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
+    view, y, x = wp.tid()
+    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF)))
+    out_valid[view, y, x] = wp.uint8(f > 1.0)
+    out_depth[view, y, x] = f
+    out_corr[view, y, x] = wp.vec2(f, f)
+    for ch in range(out_attributes.shape[3]):
+        out_attributes[view, y, x, ch] = f
+
+
+@wp.kernel
+def resolve_floor_flat(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
+                       out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
+    index = wp.tid()
+    rows = keys.shape[1]
+    cols = keys.shape[2]
+    if index >= keys.shape[0] * rows * cols:
+        return
+    vij = raster.view_row_col(index, rows, cols)
+    view, y, x = vij[0], vij[1], vij[2]
+    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF)))
+    out_valid[view, y, x] = wp.uint8(f > 1.0)
+    out_depth[view, y, x] = f
+    out_corr[view, y, x] = wp.vec2(f, f)
+    for ch in range(out_attributes.shape[3]):
+        out_attributes[view, y, x, ch] = f
+
+
+@wp.kernel
+def visibility_floor_3d(keys: wp.array3d(dtype=wp.uint64), screen: wp.array3d(dtype=wp.vec3), depth0: wp.array3d(dtype=float),
+                        out_corr: wp.array3d(dtype=wp.vec2), out_visible: wp.array3d(dtype=wp.uint8)):
+    view, y, x = wp.tid()
+    s = screen[view, y, x]
+    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF))) + depth0[view, y, x]
+    out_corr[view, y, x] = wp.vec2(s[0], s[1])
+    out_visible[view, y, x] = wp.uint8(f > s[2])
+
+
+@wp.kernel
+def copy_floor(src: wp.array(dtype=wp.vec4), dst: wp.array(dtype=wp.vec4)):
+    i = wp.tid()
+    dst[i] = src[i]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--views", type=int, nargs="+", default=[64])
+    ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
+    args = ap.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    size = args.size
+    d = wp.get_device(args.device)
+    n = 1 << 26  # 1 GiB of vec4: far beyond L2
+    src, dst = wp.zeros(n // 4 if d.is_cpu else n, dtype=wp.vec4, device=d), wp.empty(n // 4 if d.is_cpu else n, dtype=wp.vec4, device=d)
+    ms = time_it(lambda: wp.copy(dst, src), args.device, 2, 10)
+    ms_kernel = time_it(lambda: wp.launch(copy_floor, src.shape, inputs=[src], outputs=[dst], device=d), args.device, 2, 10)
+    gb = 2 * src.capacity / 1e9
+    print(f"copy rate: wp.copy {gb / ms * 1e3:.0f} GB/s, a vec4 copy kernel {gb / ms_kernel * 1e3:.0f} GB/s (read + write of {gb / 2:.2f} GB)")
+    rate = gb / ms_kernel  # GB per ms
+    del src, dst
+    for b in args.views:
+        stage = WarpStage(args.device, *make_inputs(size, b))
+        stage.run()
+        st, px = stage, stage.pixels
+        vis_corr, vis = stage.source
+        flat = ((b * size * size + 255) // 256 * 256,)
+        pixels = b * size * size
+        rows = [
+            ("grid_from_relative_depth", 17, stage.prepare),
+            ("  floor, 3-D launch", 17, lambda: wp.launch(grid_floor_3d, st.depth0.shape, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
+            ("  floor, flat launch", 17, lambda: wp.launch(grid_floor_flat, flat, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
+            ("resolve_pixels", 33, lambda: raster.resolve_pixels(st.keys, st.screen, st.depth0, st.image, device=d, out=px)),
+            ("  floor, 3-D launch", 33, lambda: wp.launch(resolve_floor_3d, st.keys.shape, inputs=[st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
+            ("  floor, flat launch", 33, lambda: wp.launch(resolve_floor_flat, flat, inputs=[st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
+            ("resolve_source_visibility", 33, lambda: raster.resolve_source_visibility(st.keys, st.screen, st.depth0, st.cells, device=d, out=st.source)),
+            ("  floor, 3-D launch", 33, lambda: wp.launch(visibility_floor_3d, st.keys.shape, inputs=[st.keys, st.screen, st.depth0], outputs=[vis_corr, vis], device=d)),
+        ]
+        print(f"B={b}, {size}²: {'launch':<28} {'ms':>8} {'B/px':>5} {'GB/s':>7} {'at copy rate':>13}")
+        for name, bytes_per_pixel, fn in rows:
+            ms = time_it(fn, args.device, 3 if not d.is_cpu else 1, 20 if not d.is_cpu else 2)
+            gbs = bytes_per_pixel * pixels / 1e9 / ms
+            print(f"  {name:<34} {ms:8.3f} {bytes_per_pixel:>5} {gbs * 1e3:7.0f} {bytes_per_pixel * pixels / 1e9 / rate:12.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
