@@ -68,18 +68,20 @@ def main() -> None:
             timed[name] = time_it(fn, args.device, 3, 20)
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, schedule) of every configuration whose keys were identical
-        print(f"  {'schedule':>9} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
+        print(f"  {'schedule':>9} {'direct_pixels':>13} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
         caps = (None,) if d.is_cpu else (None, 0, 64, 96)
-        configs = [("warp", large, None) for large in (64, 128, 512, 1024, 4096)] + [("warp", 256, regs) for regs in caps]
+        configs = [("warp", 0, large, None) for large in (64, 128, 512, 1024, 4096)] + [("warp", 0, 256, regs) for regs in caps]
+        configs += [("warp", direct, 256, regs) for direct in (1, 2, 4) for regs in ((None,) if d.is_cpu else (None, 0))]
         if not d.is_cpu:
-            configs += [("balanced", 256, regs) for regs in (0, 80)]
-        for schedule, large, regs in configs:
-            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, large_pixels=large, max_registers=regs, **call)  # noqa: E731
+            configs += [("balanced", 0, 256, regs) for regs in (0, 80)]
+        for schedule, direct, large, regs in configs:
+            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, direct_pixels=direct, large_pixels=large,  # noqa: E731
+                                               max_registers=regs, **call)
             ms = time_it(fn, args.device, 2, 10)
             same = np.array_equal(stage.keys.numpy(), reference)
-            print(f"  {schedule:>9} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+            print(f"  {schedule:>9} {direct:>13} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
             if same:
-                swept.append((ms, dict(schedule=schedule, large_pixels=large, max_registers=regs)))
+                swept.append((ms, dict(schedule=schedule, direct_pixels=direct, large_pixels=large, max_registers=regs)))
         if swept:
             ms, best = min(swept, key=lambda r: r[0])
             options = ", ".join(f"{k}={v}" for k, v in best.items())

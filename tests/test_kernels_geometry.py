@@ -200,8 +200,8 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     np.testing.assert_array_equal(direct_hits.numpy(), ref_hits)
     # and by the one-pass schedule's pooled warp (boxes up to 64 px wide)
     warp_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    pooled = raster.rasterize_grid(screen, cells, size1=size1, schedule="warp", large_pixels=1 << 16, workspace=ws, device=device,
-                                   out_hits=warp_hits).numpy()
+    pooled = raster.rasterize_grid(screen, cells, size1=size1, schedule="warp", direct_pixels=0, large_pixels=1 << 16, workspace=ws,
+                                   device=device, out_hits=warp_hits).numpy()
     np.testing.assert_array_equal(pooled, keys)
     np.testing.assert_array_equal(warp_hits.numpy(), ref_hits)
 
@@ -369,18 +369,19 @@ def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
 
 
-@pytest.mark.parametrize("max_registers", [None, 0, 64])
-def test_warp_schedule_matches_the_balanced_schedule(device, rng, max_registers):
-    """The one-pass schedule (a warp's lanes pool their triangles' box pixels), with or without a
-    register cap, gives the keys and hits of the balanced pass and of the brute-force reference,
-    on a scene of 1 to ~100-pixel triangles, some of them queued."""
+@pytest.mark.parametrize("max_registers, direct_pixels", [(None, 0), (0, 0), (64, 0), (None, 2), (None, 1 << 10)])
+def test_warp_schedule_matches_the_balanced_schedule(device, rng, max_registers, direct_pixels):
+    """The one-pass schedule (each lane draws its first ``direct_pixels`` box pixels, then the
+    warp's lanes pool the rest: all, some or none of them), with or without a register cap, gives
+    the keys and hits of the balanced pass and of the brute-force reference, on a scene of 1 to
+    ~100-pixel triangles, some of them queued."""
     screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(screen.shape, device=device)
     runs = []
-    for schedule, regs in (("balanced", 0), ("warp", max_registers)):
+    for schedule, regs, direct in (("balanced", 0, None), ("warp", max_registers, direct_pixels)):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule=schedule, large_pixels=32, max_registers=regs, workspace=ws,
-                                     device=device, out_hits=hits)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule=schedule, direct_pixels=direct, large_pixels=32,
+                                     max_registers=regs, workspace=ws, device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy(), int(ws.large_count.numpy()[0])))
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
     np.testing.assert_array_equal(runs[1][1], runs[0][1])

@@ -666,16 +666,27 @@ def warp_inclusive_sum(x: int) -> int:
 def draw_warp_pixels(
     p: PixelSetup,
     n: int,
+    direct: int,
     view: int,
     count_hits: int,
     out_keys: wp.array3d(dtype=wp.uint64),
     out_hits: wp.array3d(dtype=wp.int32),
 ):
-    """The warp's lanes test the box pixels of their triangles together: lane L's ``n`` pixels
-    (its triangle's box, row by row) follow those of lanes 0 … L−1 in one list, and each round
-    every lane takes one pixel of it, reading its triangle from the lane that set it up. So a
-    warp runs ⌈Σn / 32⌉ rounds, not max n, whatever the mix of box sizes; a lane with n = 0
-    still takes part. Every lane of the warp must call it (``n`` may be 0)."""
+    """The warp's lanes test the ``n`` box pixels of their triangles (row by row): each lane its
+    own first ``direct``, in at most ``direct`` steps of the warp; then the rest together: lane
+    L's remaining pixels follow those of lanes 0 … L−1 in one list, and each round every lane
+    takes one pixel of it, reading its triangle from the lane that set it up. So the pool runs
+    ⌈Σ rest / 32⌉ rounds, not max n, whatever the mix of box sizes, and a round costs some 25
+    shuffles where a direct step costs none; a lane with nothing left still takes part. Every
+    lane of the warp must call it (``n`` may be 0)."""
+    box_width = p.x1 - p.x0 + 1
+    for local in range(wp.min(n, direct)):
+        row = local // box_width
+        px = p.x0 + local - row * box_width
+        py = p.y0 + row
+        if covers_pixel(p, px, py):
+            offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+    n = wp.max(n - direct, 0)
     lanes = warp_lanes()
     lane = warp_lane()
     ends = warp_inclusive_sum(n)
@@ -693,7 +704,7 @@ def draw_warp_pixels(
             if warp_read_int(ends, owner + step - 1) <= item:
                 owner += step
             step = step >> 1
-        local = item - warp_read_int(starts, owner)
+        local = item - warp_read_int(starts, owner) + direct  # the owner drew its first ``direct`` itself
         q = PixelSetup()  # the owner's triangle
         q.at_box = wp.vec3i(warp_read_int(p.at_box[0], owner), warp_read_int(p.at_box[1], owner), warp_read_int(p.at_box[2], owner))
         q.step_x = wp.vec3i(warp_read_int(p.step_x[0], owner), warp_read_int(p.step_x[1], owner), warp_read_int(p.step_x[2], owner))
@@ -905,6 +916,7 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
         cell_keep: wp.array3d(dtype=wp.uint8),
         near: float,
         count_hits: int,
+        direct_pixels: int,
         large_pixels: int,
         out_large: wp.array(dtype=wp.vec4i),
         out_large_count: wp.array(dtype=wp.int32),
@@ -913,7 +925,8 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
     ):
         # One thread per cell (the launch is rounded up to whole warps; the extra lanes have no
         # cell), each triangle set up once: triangle k of the warp's 32 cells is drawn by the whole
-        # warp (``draw_warp_pixels``), so the lanes stay in step whatever their boxes. A triangle
+        # warp (``draw_warp_pixels``: each lane its first ``direct_pixels`` box pixels, then the
+        # rest pooled), so the lanes stay in step whatever their boxes. A triangle
         # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
         # queued instead (out_large_count counts every one, queued or not).
         vij = view_row_col(wp.tid(), cell_keep.shape[1], cell_keep.shape[2])
@@ -934,7 +947,7 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
                         p = pixel_setup(t)
                     else:
                         queue_large_triangle(out_large, out_large_count, view, i, j, k)
-            draw_warp_pixels(p, n, view, count_hits, out_keys, out_hits)
+            draw_warp_pixels(p, n, direct_pixels, view, count_hits, out_keys, out_hits)
 
     _name_variant(rasterize_cells_kernel, "rasterize_cells_kernel", max_registers)
     return wp.kernel(rasterize_cells_kernel, module=module, **_kernel_options(module, max_registers))
@@ -1282,12 +1295,14 @@ def rasterize_grid(
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
-        schedule: ``"warp"`` or ``"balanced"`` (default ``SCHEDULE``); ``direct_pixels``,
-            ``pixel_chunk`` and ``pixel_threads`` apply to the balanced one only.
-        direct_pixels: bounding-box size (pixels) up to which the counting thread draws a
-            triangle itself (0: none, the balanced pass draws them; default ``DIRECT_PIXELS`` on
-            CUDA, 0, since any drawing there measured slower, and ``large_pixels`` on the CPU,
-            which gains nothing from the balance and saves the second set-up).
+        schedule: ``"warp"`` or ``"balanced"`` (default ``SCHEDULE``); ``pixel_chunk`` and
+            ``pixel_threads`` apply to the balanced one only.
+        direct_pixels: balanced schedule: the bounding-box size (pixels) up to which the
+            counting thread draws a triangle itself (0: none, the balanced pass draws them). Warp
+            schedule: how many of its box pixels each lane tests itself before the warp pools the
+            rest (0: all pooled). Default ``DIRECT_PIXELS`` on CUDA, 0, since any drawing by the
+            counting thread there measured slower, and ``large_pixels`` on the CPU, which gains
+            nothing from the balance or the pool (a CPU warp is one lane).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
         pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
@@ -1356,7 +1371,7 @@ def rasterize_grid(
         wp.launch(
             kernels[0],
             dim=threads,
-            inputs=[s, m, float(near), count_hits, int(large_pixels)],
+            inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
             outputs=[ws.large, ws.large_count, out, hits],
             device=device,
         )
