@@ -3,7 +3,8 @@ activity of one call (fills, the counting launch that also draws the smallest tr
 scan, the balanced launch, the large-triangle launch) from Warp's activity timing; the whole
 call against its schedule (the direct-draw and large-triangle thresholds, pixels per chunk,
 threads); and floors of the same launch shape: a kernel that
-only reads each cell's corners, and a device-wide fill of the keys.
+only reads each cell's corners, a device-wide fill of the keys, and one 64-bit atomic min per
+key, as PTX atom (Warp's atomic_min) and as red (no value returned).
 
     PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64]
 
@@ -29,6 +30,34 @@ def read_corners_kernel(screen: wp.array3d(dtype=wp.vec3), cell_keep: wp.array3d
         return
     s = screen[view, i, j] + screen[view, i, j + 1] + screen[view, i + 1, j] + screen[view, i + 1, j + 1]
     out[view, i, j] = s[0] + s[1] + s[2]
+
+
+@wp.kernel
+def atomic_min_floor_kernel(keys: wp.array3d(dtype=wp.uint64)):
+    # one 64-bit atomic min per key, as the passes offer a covered pixel (Warp's atomic_min,
+    # whose old value the passes never read)
+    view, y, x = wp.tid()
+    wp.atomic_min(keys, view, y, x, wp.uint64(y * 4096 + x))
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+asm volatile("red.global.min.u64 [%0], %1;" :: "l"(&wp::index(keys, view, y, x)), "l"((unsigned long long)key) : "memory");
+#else
+wp::atomic_min(keys, view, y, x, key);
+#endif
+"""
+)
+def reduce_min(keys: wp.array3d(dtype=wp.uint64), view: int, y: int, x: int, key: wp.uint64):
+    ...
+
+
+@wp.kernel
+def reduce_min_floor_kernel(keys: wp.array3d(dtype=wp.uint64)):
+    # the same as a fire-and-forget reduction (PTX red), which returns nothing to wait for
+    view, y, x = wp.tid()
+    reduce_min(keys, view, y, x, wp.uint64(y * 4096 + x))
 
 
 def main() -> None:
@@ -60,6 +89,8 @@ def main() -> None:
         rows = [
             ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
             ("floor: fill the keys", lambda: stage.keys.fill_(raster.EMPTY_KEY)),
+            ("floor: an atomic min per key (atom)", lambda: wp.launch(atomic_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
+            ("floor: an atomic min per key (red)", lambda: wp.launch(reduce_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
             ("schedule warp, its defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule="warp", **call)),
         ]
