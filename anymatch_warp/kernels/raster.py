@@ -705,27 +705,29 @@ def draw_warp_pixels(
                 owner += step
             step = step >> 1
         local = item - warp_read_int(starts, owner) + direct  # the owner drew its first ``direct`` itself
-        q = PixelSetup()  # the owner's triangle
-        q.at_box = wp.vec3i(warp_read_int(p.at_box[0], owner), warp_read_int(p.at_box[1], owner), warp_read_int(p.at_box[2], owner))
-        q.step_x = wp.vec3i(warp_read_int(p.step_x[0], owner), warp_read_int(p.step_x[1], owner), warp_read_int(p.step_x[2], owner))
-        q.step_y = wp.vec3i(warp_read_int(p.step_y[0], owner), warp_read_int(p.step_y[1], owner), warp_read_int(p.step_y[2], owner))
-        owner_shape = warp_read_int(shape, owner)
+        # the owner's triangle: first what the fill rule needs, then (once that is no longer
+        # live) what the depth test needs, so that fewer registers hold it at a time
+        q = PixelSetup()
+        owner_shape = warp_read_int(shape, owner)  # a lane without a triangle has a 1-pixel box
         q.ties = owner_shape & 7
         q.x0 = warp_read_int(p.x0, owner)
         q.y0 = warp_read_int(p.y0, owner)
+        box_width = owner_shape >> 3
+        row = local // box_width
+        px = q.x0 + local - row * box_width
+        py = q.y0 + row
+        q.at_box = wp.vec3i(warp_read_int(p.at_box[0], owner), warp_read_int(p.at_box[1], owner), warp_read_int(p.at_box[2], owner))
+        q.step_x = wp.vec3i(warp_read_int(p.step_x[0], owner), warp_read_int(p.step_x[1], owner), warp_read_int(p.step_x[2], owner))
+        q.step_y = wp.vec3i(warp_read_int(p.step_y[0], owner), warp_read_int(p.step_y[1], owner), warp_read_int(p.step_y[2], owner))
+        covered = item < total and covers_pixel(q, px, py)
         q.origin = wp.vec2(warp_read_float(p.origin[0], owner), warp_read_float(p.origin[1], owner))
         q.inv_depth = wp.vec3(
             warp_read_float(p.inv_depth[0], owner), warp_read_float(p.inv_depth[1], owner), warp_read_float(p.inv_depth[2], owner)
         )
         q.tri = wp.uint64(warp_read_int(tri, owner))
         owner_view = warp_read_int(view, owner)
-        if item < total:
-            box_width = owner_shape >> 3
-            row = local // box_width
-            px = q.x0 + local - row * box_width
-            py = q.y0 + row
-            if covers_pixel(q, px, py):
-                offer_depth(q.origin, q.inv_depth, q.tri, owner_view, px, py, count_hits, out_keys, out_hits)
+        if covered:
+            offer_depth(q.origin, q.inv_depth, q.tri, owner_view, px, py, count_hits, out_keys, out_hits)
         base += lanes
 
 
