@@ -101,8 +101,9 @@ def main() -> None:
         swept = []  # (ms, schedule) of every configuration whose keys were identical
         print(f"  {'schedule':>9} {'direct_pixels':>13} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
         caps = (None,) if d.is_cpu else (None, 0, 64, 96)
-        configs = [("warp", 0, large, None) for large in (64, 128, 512, 1024, 4096)] + [("warp", 0, 256, regs) for regs in caps]
-        configs += [("warp", direct, 256, regs) for direct in (1, 2, 4) for regs in ((None,) if d.is_cpu else (None, 0))]
+        # the rows that compile nothing new first (a lease may end before the last)
+        configs = [("warp", direct, 256, None) for direct in (0, 1, 2, 4)] + [("warp", 0, large, None) for large in (64, 128, 512, 1024, 4096)]
+        configs += [("warp", direct, 256, regs) for regs in caps[1:] for direct in (0, 1, 2)]
         if not d.is_cpu:
             configs += [("balanced", 0, 256, regs) for regs in (0, 80)]
         for schedule, direct, large, regs in configs:
