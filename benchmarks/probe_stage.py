@@ -1,8 +1,9 @@
 """Where the stage's three non-rasteriser launches lose time (a CUDA diagnostic, not a benchmark
 table): each of grid_from_relative_depth, resolve_pixels and resolve_source_visibility against a
 kernel that moves the same bytes in the same launch shape and does no arithmetic, in a 3-D launch
-(what the stage uses: ``wp.tid()`` unravels a 64-bit index) and in a flat one (one int32 index,
-unravelled with two int32 divisions); and the card's device-to-device copy rate.
+(what the stage uses: ``wp.tid()`` unravels a 64-bit index, by 32-bit divisions where it fits)
+and in a flat one (one int32 index, unravelled with two int32 divisions); and the card's
+device-to-device copy rate.
 
     PYTHONPATH=.:benchmarks python benchmarks/probe_stage.py [--views 64] [--size 512]
 
