@@ -24,62 +24,59 @@ from bench_geometry import WarpStage, make_inputs, time_it
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.kernel
-def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
-                  out_cells: wp.array3d(dtype=wp.uint8)):
-    view, y, x = wp.tid()
+@wp.func
+def write_grid_floor(depth_rel: wp.array3d(dtype=float), view: int, y: int, x: int, out_depth: wp.array3d(dtype=float),
+                     out_screen: wp.array3d(dtype=wp.vec3), out_cells: wp.array3d(dtype=wp.uint8)):
+    # grid_from_relative_depth's bytes: the shared relative depth in, depth0, screen and the cell mask out
     d = depth_rel[0, y, x]
     out_depth[view, y, x] = d
     out_screen[view, y, x] = wp.vec3(d, d, d)
     if y < out_cells.shape[1] and x < out_cells.shape[2]:
         out_cells[view, y, x] = wp.uint8(d > 0.5)
+
+
+@wp.func
+def write_resolve_floor(keys: wp.array3d(dtype=wp.uint64), view: int, y: int, x: int, out_valid: wp.array3d(dtype=wp.uint8),
+                        out_depth: wp.array3d(dtype=float), out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
+    # resolve_pixels' bytes without its gathers: the key in, valid, depth, corr and attributes out
+    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF)))
+    out_valid[view, y, x] = wp.uint8(f > 1.0)
+    out_depth[view, y, x] = f
+    out_corr[view, y, x] = wp.vec2(f, f)
+    for ch in range(out_attributes.shape[3]):
+        out_attributes[view, y, x, ch] = f
+
+
+@wp.kernel
+def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
+                  out_cells: wp.array3d(dtype=wp.uint8)):
+    view, y, x = wp.tid()
+    write_grid_floor(depth_rel, view, y, x, out_depth, out_screen, out_cells)
 
 
 @wp.kernel
 def grid_floor_flat(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
                     out_cells: wp.array3d(dtype=wp.uint8)):
     index = wp.tid()
-    rows = out_depth.shape[1]
-    cols = out_depth.shape[2]
-    if index >= out_depth.shape[0] * rows * cols:
-        return
-    vij = raster.view_row_col(index, rows, cols)
-    view, y, x = vij[0], vij[1], vij[2]
-    d = depth_rel[0, y, x]
-    out_depth[view, y, x] = d
-    out_screen[view, y, x] = wp.vec3(d, d, d)
-    if y < out_cells.shape[1] and x < out_cells.shape[2]:
-        out_cells[view, y, x] = wp.uint8(d > 0.5)
+    if index < out_depth.shape[0] * out_depth.shape[1] * out_depth.shape[2]:
+        vij = raster.view_row_col(index, out_depth.shape[1], out_depth.shape[2])
+        write_grid_floor(depth_rel, vij[0], vij[1], vij[2], out_depth, out_screen, out_cells)
 
 
 @wp.kernel
 def resolve_floor_3d(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
                      out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
     view, y, x = wp.tid()
-    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF)))
-    out_valid[view, y, x] = wp.uint8(f > 1.0)
-    out_depth[view, y, x] = f
-    out_corr[view, y, x] = wp.vec2(f, f)
-    for ch in range(out_attributes.shape[3]):
-        out_attributes[view, y, x, ch] = f
+    write_resolve_floor(keys, view, y, x, out_valid, out_depth, out_corr, out_attributes)
 
 
 @wp.kernel
 def resolve_floor_flat(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
                        out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
     index = wp.tid()
-    rows = keys.shape[1]
-    cols = keys.shape[2]
-    if index >= keys.shape[0] * rows * cols:
-        return
-    vij = raster.view_row_col(index, rows, cols)
-    view, y, x = vij[0], vij[1], vij[2]
-    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF)))
-    out_valid[view, y, x] = wp.uint8(f > 1.0)
-    out_depth[view, y, x] = f
-    out_corr[view, y, x] = wp.vec2(f, f)
-    for ch in range(out_attributes.shape[3]):
-        out_attributes[view, y, x, ch] = f
+    if index < keys.shape[0] * keys.shape[1] * keys.shape[2]:
+        vij = raster.view_row_col(index, keys.shape[1], keys.shape[2])
+        write_resolve_floor(keys, vij[0], vij[1], vij[2], out_valid, out_depth, out_corr, out_attributes)
 
 
 @wp.kernel
