@@ -64,7 +64,7 @@ def main() -> None:
 
     print(f"sm_{args.arch}, warp {wp.__version__}; occupancy for blocks of 256 threads")
     print(f"{'kernel':<40} {'regs':>5} {'stack B':>8} {'occupancy':>10}")
-    capped = [raster._capped_kernel(which, regs).module for regs in (64, 80) for which in ("cells", "count", "count_and_draw", "box")]
+    capped = [raster._capped_kernel(which, regs).module for regs in (64, 80) for which in ("triangles", "count", "count_and_draw", "box")]
     with tempfile.TemporaryDirectory() as tmp:
         for module in (geometry, raster, normals, events, *capped):
             for path in wp.compile_aot_module(module, arch=args.arch, module_dir=tmp, use_ptx=False):

@@ -22,9 +22,10 @@ in its own thread lets the lanes of a warp walk boxes of different sizes, so the
 paths one after another. The default schedule (``"balanced"``) has one thread per cell count its
 triangles' box pixels, lays them out as one list by a prefix sum, and tests that list in a second
 launch, in equal chunks per thread, which sets each triangle up again. The other (``"warp"``, not
-yet timed on a GPU) keeps one thread per cell, sets each triangle up once, and lets the 32 lanes
-of a warp pool their triangles' box pixels: each round, every lane tests one pixel of the pool,
-reading its triangle's set-up from the lane that made it (register shuffles), so a warp runs
+yet timed on a GPU) has one thread per triangle, sets each triangle up once, and lets the 32
+lanes of a warp pool their triangles' box pixels (after each has tested its first
+``direct_pixels`` itself): each round, every lane tests one pixel of the pool, reading its
+triangle's set-up from the lane that made it (register shuffles), so a warp runs
 ⌈pooled pixels / 32⌉ rounds rather than its largest box. Both draw in int32,
 for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a
 launch that gives each one many threads, and those threads test only the rows' spans.
@@ -910,10 +911,10 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
 rasterize_box_pixels_kernel = _rasterize_box_pixels()
 
 
-def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
+def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
     """The one-pass schedule's kernel (a factory, as ``_count_cell_pixels``, for register caps)."""
 
-    def rasterize_cells_kernel(
+    def rasterize_triangles_kernel(
         screen: wp.array3d(dtype=wp.vec3),
         cell_keep: wp.array3d(dtype=wp.uint8),
         near: float,
@@ -925,37 +926,35 @@ def _rasterize_cells(module: Any = None, max_registers: int | None = None) -> wp
         out_keys: wp.array3d(dtype=wp.uint64),
         out_hits: wp.array3d(dtype=wp.int32),
     ):
-        # One thread per cell (the launch is rounded up to whole warps; the extra lanes have no
-        # cell), each triangle set up once: triangle k of the warp's 32 cells is drawn by the whole
-        # warp (``draw_warp_pixels``: each lane its first ``direct_pixels`` box pixels, then the
-        # rest pooled), so the lanes stay in step whatever their boxes. A triangle
-        # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
-        # queued instead (out_large_count counts every one, queued or not).
-        vij = view_row_col(wp.tid(), cell_keep.shape[1], cell_keep.shape[2])
+        # One thread per triangle, the two of a cell side by side (the launch is rounded up to
+        # whole warps; the extra lanes have none), each set up once, and the warp's 32 triangles
+        # drawn by the whole warp (``draw_warp_pixels``: each lane its first ``direct_pixels``
+        # box pixels, then the rest pooled), so the lanes stay in step whatever their boxes. A
+        # thread per cell, looping over its two, needs 95 registers to this 78: the compiler
+        # overlaps the second triangle's set-up with the first's drawing. A triangle whose box
+        # exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is queued
+        # instead (out_large_count counts every one, queued or not).
+        index = wp.tid()
+        k = index & 1
+        vij = view_row_col(index >> 1, cell_keep.shape[1], cell_keep.shape[2])
         view = vij[0]
-        i = vij[1]
-        j = vij[2]
-        in_grid = view < cell_keep.shape[0]
-        for k in range(2):
-            n = int(0)
-            p = PixelSetup()
-            if in_grid:
-                # each triangle reads its corners (the second read hits the cache): holding the
-                # cell's four across the first triangle's drawing would cost registers
-                t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
-                if t.valid != 0:
-                    if is_pixel_pass_triangle(t, large_pixels):
-                        n = int(box_pixels(t))
-                        p = pixel_setup(t)
-                    else:
-                        queue_large_triangle(out_large, out_large_count, view, i, j, k)
-            draw_warp_pixels(p, n, direct_pixels, view, count_hits, out_keys, out_hits)
+        n = int(0)
+        p = PixelSetup()
+        if view < cell_keep.shape[0]:
+            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, vij[1], vij[2], k)
+            if t.valid != 0:
+                if is_pixel_pass_triangle(t, large_pixels):
+                    n = int(box_pixels(t))
+                    p = pixel_setup(t)
+                else:
+                    queue_large_triangle(out_large, out_large_count, view, vij[1], vij[2], k)
+        draw_warp_pixels(p, n, direct_pixels, view, count_hits, out_keys, out_hits)
 
-    _name_variant(rasterize_cells_kernel, "rasterize_cells_kernel", max_registers)
-    return wp.kernel(rasterize_cells_kernel, module=module, **_kernel_options(module, max_registers))
+    _name_variant(rasterize_triangles_kernel, "rasterize_triangles_kernel", max_registers)
+    return wp.kernel(rasterize_triangles_kernel, module=module, **_kernel_options(module, max_registers))
 
 
-rasterize_cells_kernel = _rasterize_cells()
+rasterize_triangles_kernel = _rasterize_triangles()
 
 
 @wp.kernel
@@ -1173,9 +1172,9 @@ _CAN_CAP_REGISTERS = "cuda_max_registers" in inspect.signature(wp.kernel).parame
 
 @functools.lru_cache(maxsize=None)
 def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
-    """A register-capped pass kernel (``which``: "cells", "count", "count_and_draw" or "box"), made once."""
-    if which == "cells":
-        return _rasterize_cells("unique", max_registers)
+    """A register-capped pass kernel (``which``: "triangles", "count", "count_and_draw" or "box"), made once."""
+    if which == "triangles":
+        return _rasterize_triangles("unique", max_registers)
     if which == "box":
         return _rasterize_box_pixels("unique", max_registers)
     return _count_cell_pixels(which == "count_and_draw", "unique", max_registers)
@@ -1205,7 +1204,7 @@ def _pass_kernels(schedule: str, draw: bool, max_registers: int | None) -> tuple
     """The drawing kernels of ``schedule`` before the large-triangle launches: (one-pass kernel,)
     or (pass-1 kernel, pass-2 kernel)."""
     if schedule == "warp":
-        return (rasterize_cells_kernel if max_registers is None else _capped_kernel("cells", int(max_registers)),)
+        return (rasterize_triangles_kernel if max_registers is None else _capped_kernel("triangles", int(max_registers)),)
     if max_registers is None:
         return (count_and_draw_cell_pixels_kernel if draw else count_cell_pixels_kernel), rasterize_box_pixels_kernel
     return _capped_kernel("count_and_draw" if draw else "count", int(max_registers)), _capped_kernel("box", int(max_registers))
@@ -1283,9 +1282,10 @@ def rasterize_grid(
     sets up its two triangles, draws those whose box has at most ``direct_pixels`` pixels and
     counts the box pixels of the others; a prefix sum lays all those pixels out as one list; a
     balanced launch sets each triangle up again and tests the list in equal chunks per thread.
-    ``"warp"`` (untimed on a GPU so far): one launch, one thread per cell, sets up each triangle
-    once, and the 32 lanes of a warp test their triangles' box pixels together, one pixel per
-    lane per round (on the CPU a warp is one thread, which draws its own). Both test in int32. Triangles whose box exceeds ``large_pixels``
+    ``"warp"`` (untimed on a GPU so far): one launch, one thread per triangle, sets up each
+    triangle once, and the 32 lanes of a warp test their triangles' box pixels together, one
+    pixel per lane per round, after each lane has tested its first ``direct_pixels`` (on the CPU
+    a warp is one thread, which draws its own). Both test in int32. Triangles whose box exceeds ``large_pixels``
     or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near the camera can span
     the whole view) are queued instead for a launch with ``RASTER_LANES`` threads each, which test
     only the rows' spans; if the queue overflows, a last launch draws them all instead (it leaves
@@ -1367,9 +1367,9 @@ def rasterize_grid(
     count_hits = int(out_hits is not None)
     kernels = _pass_kernels(schedule, direct_pixels > 0, _register_cap(device, max_registers))
     if schedule == "warp":
-        # whole warps on CUDA (draw_warp_pixels needs every lane); the extra lanes have no cell
-        n_cells = flat_launch_size("cell_keep", tuple(m.shape))
-        threads = n_cells if device.is_cpu else -(-n_cells // 32) * 32
+        # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
+        n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
+        threads = n_triangles if device.is_cpu else -(-n_triangles // 32) * 32
         wp.launch(
             kernels[0],
             dim=threads,
