@@ -6,7 +6,8 @@
 #   the Warp-kernel tests, the CPU/CUDA bit check, 512² geometry, the event benchmark, the
 #   rasteriser probe and the render job)
 #   bash benchmarks/gpu_session.sh raster   (about two minutes: the rasteriser probe at B = 64, the
-#   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
+#   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the
+#   CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)

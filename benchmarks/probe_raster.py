@@ -92,8 +92,7 @@ def main() -> None:
             ("floor: an atomic min per key (atom)", lambda: wp.launch(atomic_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("floor: an atomic min per key (red)", lambda: wp.launch(reduce_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
-            ("schedule warp, its defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule="warp", **call)),
-        ]
+        ]  # the warp schedule's CUDA defaults are the sweep's first row
         timed = {}
         for name, fn in rows:
             timed[name] = time_it(fn, args.device, 3, 20)

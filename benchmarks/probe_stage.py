@@ -117,8 +117,8 @@ def main() -> None:
         stage.run()
         st, px = stage, stage.pixels
         vis_corr, vis = stage.source
-        flat = ((b * size * size + 255) // 256 * 256,)
         pixels = b * size * size
+        flat = (pixels,)
         rows = [
             ("grid_from_relative_depth", 17, stage.prepare),
             ("  floor, 3-D launch", 17, lambda: wp.launch(grid_floor_3d, st.depth0.shape, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),

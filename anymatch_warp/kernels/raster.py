@@ -542,6 +542,13 @@ def box_pixels(t: TriangleSetup) -> wp.int64:
 
 
 @wp.func
+def box_pixel(x0: int, y0: int, width: int, local: int) -> wp.vec2i:
+    """(px, py) of pixel ``local`` of a box ``width`` pixels wide from (x0, y0), row by row."""
+    row = local // width
+    return wp.vec2i(x0 + local - row * width, y0 + row)
+
+
+@wp.func
 def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, hi: int, item: wp.int64) -> int:
     """The first index c in [lo, hi) with ends[c] > item, by bisection (hi if none; ends is
     non-decreasing)."""
@@ -682,18 +689,16 @@ def draw_warp_pixels(
     lane of the warp must call it (``n`` may be 0)."""
     box_width = p.x1 - p.x0 + 1
     for local in range(wp.min(n, direct)):
-        row = local // box_width
-        px = p.x0 + local - row * box_width
-        py = p.y0 + row
-        if covers_pixel(p, px, py):
-            offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+        pixel = box_pixel(p.x0, p.y0, box_width, local)
+        if covers_pixel(p, pixel[0], pixel[1]):
+            offer_depth(p.origin, p.inv_depth, p.tri, view, pixel[0], pixel[1], count_hits, out_keys, out_hits)
     n = wp.max(n - direct, 0)
     lanes = warp_lanes()
     lane = warp_lane()
     ends = warp_inclusive_sum(n)
     starts = ends - n
     total = warp_read_int(ends, lanes - 1)
-    shape = p.ties | ((p.x1 - p.x0 + 1) << 3)  # the fill rule's 3 bits and the box's width
+    shape = p.ties | (box_width << 3)  # the fill rule's 3 bits and the box's width
     tri = int(p.tri)
     base = int(0)
     while base < total:  # the same rounds in every lane
@@ -713,14 +718,11 @@ def draw_warp_pixels(
         q.ties = owner_shape & 7
         q.x0 = warp_read_int(p.x0, owner)
         q.y0 = warp_read_int(p.y0, owner)
-        box_width = owner_shape >> 3
-        row = local // box_width
-        px = q.x0 + local - row * box_width
-        py = q.y0 + row
+        pixel = box_pixel(q.x0, q.y0, owner_shape >> 3, local)
         q.at_box = wp.vec3i(warp_read_int(p.at_box[0], owner), warp_read_int(p.at_box[1], owner), warp_read_int(p.at_box[2], owner))
         q.step_x = wp.vec3i(warp_read_int(p.step_x[0], owner), warp_read_int(p.step_x[1], owner), warp_read_int(p.step_x[2], owner))
         q.step_y = wp.vec3i(warp_read_int(p.step_y[0], owner), warp_read_int(p.step_y[1], owner), warp_read_int(p.step_y[2], owner))
-        covered = item < total and covers_pixel(q, px, py)
+        covered = item < total and covers_pixel(q, pixel[0], pixel[1])
         q.origin = wp.vec2(warp_read_float(p.origin[0], owner), warp_read_float(p.origin[1], owner))
         q.inv_depth = wp.vec3(
             warp_read_float(p.inv_depth[0], owner), warp_read_float(p.inv_depth[1], owner), warp_read_float(p.inv_depth[2], owner)
@@ -728,7 +730,7 @@ def draw_warp_pixels(
         q.tri = wp.uint64(warp_read_int(tri, owner))
         owner_view = warp_read_int(view, owner)
         if covered:
-            offer_depth(q.origin, q.inv_depth, q.tri, owner_view, px, py, count_hits, out_keys, out_hits)
+            offer_depth(q.origin, q.inv_depth, q.tri, owner_view, pixel[0], pixel[1], count_hits, out_keys, out_hits)
         base += lanes
 
 
@@ -889,11 +891,9 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
                     p = pixel_setup(t)
                     # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32
                     # (an int64 division is a long software routine on the GPU)
-                    local = int(offset)
-                    width = t.x1 - t.x0 + 1
-                    row = local // width
-                    py = t.y0 + row
-                    px = t.x0 + local - row * width
+                    pixel = box_pixel(t.x0, t.y0, t.x1 - t.x0 + 1, int(offset))
+                    px = pixel[0]
+                    py = pixel[1]
                     triangle_end = item + pixels - offset
                 if covers_pixel(p, px, py):
                     offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
@@ -930,10 +930,11 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         # whole warps; the extra lanes have none), each set up once, and the warp's 32 triangles
         # drawn by the whole warp (``draw_warp_pixels``: each lane its first ``direct_pixels``
         # box pixels, then the rest pooled), so the lanes stay in step whatever their boxes. A
-        # thread per cell, looping over its two, needs 95 registers to this 78: the compiler
-        # overlaps the second triangle's set-up with the first's drawing. A triangle whose box
-        # exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is queued
-        # instead (out_large_count counts every one, queued or not).
+        # thread per cell, looping over its two, needed 95 registers to this 78
+        # (kernel_registers.py at fc234b5 and 7b2f275), probably because the compiler overlapped
+        # the second triangle's set-up with the first's drawing. A triangle whose box exceeds
+        # ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is queued instead
+        # (out_large_count counts every one, queued or not).
         index = wp.tid()
         k = index & 1
         vij = view_row_col(index >> 1, cell_keep.shape[1], cell_keep.shape[2])
