@@ -45,9 +45,10 @@ def make_inputs(size: int, n_views: int, seed: int = 0):
 class WarpStage:
     """Device buffers allocated once; ``run`` launches the whole stage with no allocation."""
 
-    def __init__(self, device, depth_rel, image, K, T, alpha, beta):
+    def __init__(self, device, depth_rel, image, K, T, alpha, beta, raster_options: dict | None = None):
         d = wp.get_device(device)
         self.device = d
+        self.raster_options = dict(raster_options or {})  # rasterize_grid's schedule options
         b, s = len(K), depth_rel.shape[0]
         put = lambda a, dt: wp.array(a, dtype=dt, device=d)  # noqa: E731
         self.depth_rel, self.image = put(depth_rel, wp.float32), put(image[None], wp.float32)
@@ -57,7 +58,7 @@ class WarpStage:
         self.screen = wp.empty((b, s, s), dtype=wp.vec3, device=d)
         self.cells = wp.empty((b, s - 1, s - 1), dtype=wp.uint8, device=d)
         self.keys = wp.empty((b, s, s), dtype=wp.uint64, device=d)
-        self.workspace = raster.make_raster_workspace((b, s, s), device=d)
+        self.workspace = raster.make_raster_workspace((b, s, s), schedule=self.raster_options.get("schedule"), device=d)
         self.pixels = raster.ResolvedPixels(
             valid=wp.empty((b, s, s), dtype=wp.uint8, device=d),
             depth=wp.empty((b, s, s), dtype=wp.float32, device=d),
@@ -70,9 +71,13 @@ class WarpStage:
     def run(self):
         d = self.device
         self.prepare()
-        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)
+        self.rasterize()
         raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
         raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
+
+    def rasterize(self):
+        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=self.device, out=self.keys,
+                              **self.raster_options)
 
     def prepare(self):
         """perturb → project → cull, fused (one launch)."""
@@ -92,7 +97,7 @@ class WarpStage:
         return [
             ("grid_from_relative_depth", self.prepare),
             ("  (3 launches, unfused)", self.prepare_unfused),
-            ("rasterize_grid", lambda: raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=d, out=self.keys)),
+            ("rasterize_grid", self.rasterize),
             ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)),
             ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),
         ]
@@ -149,6 +154,22 @@ def torch_stage(depth_rel, image, K, T, alpha, beta, near=1e-3):
     return image1.view(b, s, s, 3), corr.view(b, s, s, 2), visible0
 
 
+def parse_raster_options(items: list[str]) -> dict:
+    """``["schedule=warp", "max_registers=None", "direct_pixels=1"]`` → rasterize_grid keyword arguments."""
+    options = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--raster {item!r}: expected OPTION=VALUE")
+        options[name] = None if value == "None" else value if name == "schedule" else int(value)
+    return options
+
+
+def format_raster_options(options: dict) -> str:
+    """The inverse of ``parse_raster_options``, one line."""
+    return " ".join(f"{k}={v}" for k, v in options.items())
+
+
 def time_it(fn, device: str, warmup: int, repeat: int) -> float:
     """Median milliseconds of ``fn`` (device events on CUDA, host clock after sync on CPU)."""
     for _ in range(warmup):
@@ -180,13 +201,19 @@ def main():
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: 128², B = 1, 4")
     ap.add_argument("--per-kernel", action="store_true", help="also time each launch of the stage on its own")
+    ap.add_argument("--raster", nargs="*", default=[], metavar="OPTION=VALUE",
+                    help="rasterize_grid options instead of its defaults, e.g. schedule=warp direct_pixels=1 max_registers=64 "
+                         "(what probe_raster.py --best-out writes)")
     args = ap.parse_args()
+    raster_options = parse_raster_options(args.raster)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     if args.quick:
         args.batches, args.sizes = [1, 4], [128]
     devices = args.devices or (["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else []))
     print(f"# {time.strftime('%Y-%m-%d')}  warp {wp.__version__}  torch {torch.__version__}  {platform.processor() or platform.machine()}")
+    if raster_options:
+        print(f"# rasterize_grid options: {format_raster_options(raster_options)}")
     for dev in devices:
         if dev.startswith("cuda"):
             print(f"# {dev}: {torch.cuda.get_device_name(int(dev.split(':')[1]) if ':' in dev else 0)}")
@@ -198,7 +225,7 @@ def main():
             for dev in devices:
                 cuda = dev.startswith("cuda")
                 repeat = args.repeat or (50 if cuda else 3)
-                stage = WarpStage(dev, *inputs)
+                stage = WarpStage(dev, *inputs, raster_options=raster_options)
                 if cuda and args.graph:
                     stage.capture()
                 ms = time_it(stage.launch, dev, warmup=3 if cuda else 1, repeat=repeat)

@@ -35,8 +35,14 @@ fi
 if [ "$what" = raster ]; then
   # the shortest lease worth having (two to three minutes): the rasteriser's A/B and sweep at B = 64,
   # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cuda:0 and the CPU=CUDA test
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
+  # the stage again with the probe's fastest rasteriser configuration (same log), so one lease gives
+  # the stage's figure under the schedule the sweep picked, before any default changes
+  if [ -s "$out/best_raster.txt" ]; then
+    timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch \
+      --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_512.txt" | tail -18
+  fi
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
   # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)

@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from anymatch_warp.kernels import raster
-from bench_geometry import WarpStage, make_inputs, time_it
+from bench_geometry import WarpStage, format_raster_options, make_inputs, time_it
 
 
 @wp.kernel
@@ -65,6 +65,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, nargs="+", default=[64])
     ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
+    ap.add_argument("--best-out", default=None, metavar="PATH",
+                    help="write the fastest configuration with identical keys (of the last --views) as bench_geometry.py --raster options")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     size = args.size
@@ -115,8 +117,10 @@ def main() -> None:
                 swept.append((ms, dict(schedule=schedule, direct_pixels=direct, large_pixels=large, max_registers=regs)))
         if swept:
             ms, best = min(swept, key=lambda r: r[0])
-            options = ", ".join(f"{k}={v}" for k, v in best.items())
-            print(f"  fastest with identical keys: {options}: {ms:.3f} ms (defaults {timed['rasterize_grid, defaults']:.3f} ms)")
+            print(f"  fastest with identical keys: {format_raster_options(best)}: {ms:.3f} ms (defaults {timed['rasterize_grid, defaults']:.3f} ms)")
+            if args.best_out:
+                with open(args.best_out, "w") as f:
+                    f.write(format_raster_options(best) + "\n")
 
 
 if __name__ == "__main__":
