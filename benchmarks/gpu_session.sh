@@ -46,12 +46,17 @@ if [ "$what" = raster ]; then
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
   # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)
-  # (.device/alt2 likewise: a second variant, same log)
+  # (.device/alt2, .device/alt3 likewise: more variants, same log)
   : > "$out/geometry_alt.txt"
-  for alt in .device/alt .device/alt2; do
+  for alt in .device/alt .device/alt2 .device/alt3; do
     [ -d $alt/anymatch_warp ] || continue
     echo "# $alt" >> "$out/geometry_alt.txt"
     PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
+    # the warp-schedule-only variants also with the sweep's pick, when it is a warp schedule
+    if [ "$alt" != .device/alt ] && grep -q "schedule=warp" "$out/best_raster.txt" 2>/dev/null; then
+      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch \
+        --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
+    fi
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
