@@ -5,6 +5,12 @@ whose spills show as stack.
 
     python benchmarks/kernel_registers.py            # sm_90 (H100/H200)
     python benchmarks/kernel_registers.py --arch 80
+    python benchmarks/kernel_registers.py --cuobjdump PATH   # also each kernel's SASS instructions
+
+``--cuobjdump`` (the ``cuobjdump`` of the nvidia-cuda-cuobjdump wheel runs without a GPU) adds
+each kernel's instruction count in SASS, static, before its first subroutine (the slow paths of
+divisions): all, integer (address arithmetic and index unravelling are most of it), float,
+global loads and stores. A static count is not a time, but it compares variants of one kernel.
 
 The numbers come from the cubin's ``.nv.info`` section (EIATTR_REGCOUNT 0x2f, EIATTR_FRAME_SIZE
 0x11). Occupancy assumes blocks of 256 threads (Warp's default) and 64 Ki registers per SM
@@ -14,7 +20,10 @@ allocated in units of 8 per thread.
 from __future__ import annotations
 
 import argparse
+import collections
+import re
 import struct
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -55,24 +64,58 @@ def kernel_resources(cubin: bytes) -> dict[str, dict[str, int]]:
     return {k: v for k, v in out.items() if "regs" in v}
 
 
+_INTEGER_OPS = ("IMAD", "IADD3", "LOP3", "SHF", "LEA", "SEL", "ISETP", "VIADD", "MOV", "IABS", "I2F", "F2I", "PRMT")
+
+
+def sass_counts(cuobjdump: str, cubin: str) -> dict[str, dict[str, int]]:
+    """{kernel symbol: {"all", "int", "float", "ldg", "stg"}}: SASS instructions of each kernel's
+    body, up to its first subroutine (CALL target), NOPs left out."""
+    text = subprocess.run([cuobjdump, "-sass", cubin], check=True, capture_output=True, text=True).stdout
+    out = {}
+    for block in re.split(r"\n\s*Function : ", text)[1:]:
+        name = block.split("\n", 1)[0].strip()
+        code = [(int(a, 16), i) for a, i in re.findall(r"/\*([0-9a-f]{4,})\*/\s+([^;]*);", block)]
+        calls = [int(t, 16) for _, i in code for t in re.findall(r"CALL\.REL\.NOINC (0x[0-9a-f]+)", i)]
+        end = min(calls, default=1 << 62)
+        ops = collections.Counter()
+        for address, instruction in code:
+            words = instruction.split()
+            op = (words[1] if words[0].startswith("@") else words[0]).split(".")[0]
+            if address < end and op != "NOP":
+                ops[op] += 1
+        out[name] = {
+            "all": sum(ops.values()),
+            "int": sum(ops[k] for k in _INTEGER_OPS),
+            "float": sum(v for k, v in ops.items() if k.startswith("F") or k in ("MUFU", "HFMA2")),
+            "ldg": ops["LDG"],
+            "stg": ops["STG"],
+        }
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--arch", type=int, default=90)
+    parser.add_argument("--cuobjdump", default=None, metavar="PATH", help="also count each kernel's SASS instructions with this cuobjdump")
     args = parser.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     from anymatch_warp.kernels import events, geometry, normals, raster
 
     print(f"sm_{args.arch}, warp {wp.__version__}; occupancy for blocks of 256 threads")
-    print(f"{'kernel':<40} {'regs':>5} {'stack B':>8} {'occupancy':>10}")
+    sass_header = f" {'SASS':>6} {'int':>5} {'float':>5} {'LDG':>4} {'STG':>4}" if args.cuobjdump else ""
+    print(f"{'kernel':<40} {'regs':>5} {'stack B':>8} {'occupancy':>10}{sass_header}")
     capped = [raster._capped_kernel(which, regs).module for regs in (64, 80) for which in ("triangles", "count", "count_and_draw", "box")]
     with tempfile.TemporaryDirectory() as tmp:
         for module in (geometry, raster, normals, events, *capped):
             for path in wp.compile_aot_module(module, arch=args.arch, module_dir=tmp, use_ptx=False):
+                counts = sass_counts(args.cuobjdump, str(path)) if args.cuobjdump else {}
                 for name, r in sorted(kernel_resources(Path(path).read_bytes()).items()):
                     per_thread = -(-r["regs"] // 8) * 8
                     blocks = min(65536 // (256 * per_thread), 8)
                     short = name.split("_cuda_kernel")[0].rsplit("_", 1)[0]
-                    print(f"{short:<40} {r['regs']:>5} {r.get('frame', 0):>8} {blocks * 256 / 2048:>9.0%}")
+                    c = counts.get(name)
+                    sass = f" {c['all']:>6} {c['int']:>5} {c['float']:>5} {c['ldg']:>4} {c['stg']:>4}" if c else ""
+                    print(f"{short:<40} {r['regs']:>5} {r.get('frame', 0):>8} {blocks * 256 / 2048:>9.0%}{sass}")
 
 
 if __name__ == "__main__":
