@@ -61,6 +61,29 @@ if [ "$what" = raster ]; then
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
+if [ "$what" = short ]; then
+  # for a lease of a few minutes: the stage at B = 64 first (this package's defaults, its warp
+  # schedule with direct_pixels 0 and 1, then each .device/alt* variant), then the probe, the
+  # floors, the CPU/CUDA check; every log comes back even when the call runs out of time
+  g="python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch"
+  geo="$out/geometry_short.txt"; : > "$geo"
+  for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
+    echo "# this package ${options:-defaults}" >> "$geo"
+    timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
+  done
+  for alt in .device/alt3 .device/alt2 .device/alt; do
+    [ -d $alt/anymatch_warp ] || continue
+    for options in "" "direct_pixels=1"; do
+      [ "$alt" = .device/alt ] && [ -n "$options" ] && continue
+      echo "# $alt ${options:-defaults}" >> "$geo"
+      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
+    done
+  done
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
+  timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
+  PYTHONPATH=$PWD/.device/alt3:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee -a "$out/geometry_check.txt" | tail -3
+fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log
   g="python benchmarks/bench_geometry.py"
