@@ -19,6 +19,7 @@ import argparse
 import warp as wp
 
 from anymatch_warp.kernels import raster
+from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
 from bench_geometry import WarpStage, make_inputs, time_it
 
 wp.set_module_options({"enable_backward": False})
@@ -55,11 +56,11 @@ def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtyp
 
 
 @wp.kernel
-def grid_floor_flat(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
+def grid_floor_flat(grid: GridIndex, depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
                     out_cells: wp.array3d(dtype=wp.uint8)):
     index = wp.tid()
     if index < out_depth.shape[0] * out_depth.shape[1] * out_depth.shape[2]:
-        vij = raster.view_row_col(index, out_depth.shape[1], out_depth.shape[2])
+        vij = unravel_grid_index(grid, index)
         write_grid_floor(depth_rel, vij[0], vij[1], vij[2], out_depth, out_screen, out_cells)
 
 
@@ -71,11 +72,11 @@ def resolve_floor_3d(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dt
 
 
 @wp.kernel
-def resolve_floor_flat(keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
+def resolve_floor_flat(grid: GridIndex, keys: wp.array3d(dtype=wp.uint64), out_valid: wp.array3d(dtype=wp.uint8), out_depth: wp.array3d(dtype=float),
                        out_corr: wp.array3d(dtype=wp.vec2), out_attributes: wp.array4d(dtype=float)):
     index = wp.tid()
     if index < keys.shape[0] * keys.shape[1] * keys.shape[2]:
-        vij = raster.view_row_col(index, keys.shape[1], keys.shape[2])
+        vij = unravel_grid_index(grid, index)
         write_resolve_floor(keys, vij[0], vij[1], vij[2], out_valid, out_depth, out_corr, out_attributes)
 
 
@@ -119,13 +120,14 @@ def main() -> None:
         vis_corr, vis = stage.source
         pixels = b * size * size
         flat = (pixels,)
+        grid = grid_index(size, size)  # the flat launches unravel by multiplication (kernels.grid_index)
         rows = [
             ("grid_from_relative_depth", 17, stage.prepare),
             ("  floor, 3-D launch", 17, lambda: wp.launch(grid_floor_3d, st.depth0.shape, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
-            ("  floor, flat launch", 17, lambda: wp.launch(grid_floor_flat, flat, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
+            ("  floor, flat launch", 17, lambda: wp.launch(grid_floor_flat, flat, inputs=[grid, st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
             ("resolve_pixels", 33, lambda: raster.resolve_pixels(st.keys, st.screen, st.depth0, st.image, device=d, out=px)),
             ("  floor, 3-D launch", 33, lambda: wp.launch(resolve_floor_3d, st.keys.shape, inputs=[st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
-            ("  floor, flat launch", 33, lambda: wp.launch(resolve_floor_flat, flat, inputs=[st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
+            ("  floor, flat launch", 33, lambda: wp.launch(resolve_floor_flat, flat, inputs=[grid, st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
             ("resolve_source_visibility", 33, lambda: raster.resolve_source_visibility(st.keys, st.screen, st.depth0, st.cells, device=d, out=st.source)),
             ("  floor, 3-D launch", 33, lambda: wp.launch(visibility_floor_3d, st.keys.shape, inputs=[st.keys, st.screen, st.depth0], outputs=[vis_corr, vis], device=d)),
         ]

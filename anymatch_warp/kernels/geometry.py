@@ -16,7 +16,8 @@ from typing import Any
 import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
-from anymatch_warp.kernels._host import check_shape, output, same_device, to_warp
+from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
+from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -28,10 +29,11 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 @wp.func
 def perturb_depth_value(depth_rel: float, alpha: float, beta: float, eps: float) -> float:
-    """Paper eq. 1: D = 1 / (α·(1/D_r) + β + ε); 0 (no value) stays 0."""
+    """Paper eq. 1: D = 1 / (α·(1/D_r) + β + ε), as D_r / (α + (β + ε)·D_r) (one division, not
+    two); 0 (no value) stays 0."""
     if depth_rel <= 0.0:
         return 0.0
-    return 1.0 / (alpha / depth_rel + beta + eps)
+    return depth_rel / (alpha + (beta + eps) * depth_rel)
 
 
 @wp.func
@@ -56,7 +58,8 @@ def project_point(p: wp.vec3, K: wp.mat33) -> wp.vec3:
     so no inf/NaN reaches the rasteriser, which rejects them by their z."""
     if p[2] <= 0.0:
         return wp.vec3(0.0, 0.0, p[2])
-    return wp.vec3(K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2], p[2])
+    inv_z = 1.0 / p[2]  # one division for u and v
+    return wp.vec3(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], p[2])
 
 
 @wp.func
@@ -135,7 +138,8 @@ def cull_depth_edges_kernel(depth: wp.array3d(dtype=float), rtol: float, out_cel
 
 @wp.kernel
 def grid_from_relative_depth_kernel(
-    depth_rel: wp.array3d(dtype=float),
+    depth_rel: wp.array(dtype=float),
+    grid: GridIndex,
     shared: int,
     alpha: wp.array(dtype=float),
     beta: wp.array(dtype=float),
@@ -144,28 +148,36 @@ def grid_from_relative_depth_kernel(
     T_0to1: wp.array(dtype=wp.mat44),
     K1: wp.array(dtype=wp.mat33),
     rtol: float,
-    out_depth: wp.array3d(dtype=float),
-    out_screen: wp.array3d(dtype=wp.vec3),
-    out_cell_keep: wp.array3d(dtype=wp.uint8),
+    out_depth: wp.array(dtype=float),
+    out_screen: wp.array(dtype=wp.vec3),
+    out_cell_keep: wp.array(dtype=wp.uint8),
 ):
     # perturb → project → cull fused, one thread per vertex: the depth is written once and never
     # read back; the cell at the vertex's lower right recomputes its three other corners' depths
     # (the relative depth, shared by all views, stays in cache), so each view moves 17 bytes a
-    # vertex instead of the three launches' 25.
-    view, y, x = wp.tid()
-    src = view * (1 - shared)
+    # vertex instead of the three launches' 25. One thread per vertex of ``grid`` (B, H, W), on
+    # flat arrays: depth_rel (1 or B)·H·W, the outputs B·H·W and B·(H−1)·(W−1) (an index into a
+    # 3-D array costs three wraps and three 64-bit stride products per access).
+    vertex = wp.tid()
+    vyx = unravel_grid_index(grid, vertex)
+    view = vyx[0]
+    y = vyx[1]
+    x = vyx[2]
+    height = grid.rows
+    width = grid.cols
+    src = vertex - view * shared * height * width  # a shared map is view 0's
     a = alpha[view]
     b = beta[view]
-    d00 = perturb_depth_value(depth_rel[src, y, x], a, b, eps)
-    out_depth[view, y, x] = d00
+    d00 = perturb_depth_value(depth_rel[src], a, b, eps)
+    out_depth[vertex] = d00
     p0 = unproject_pixel(float(x), float(y), d00, K0[view])
-    out_screen[view, y, x] = project_point(transform_point(T_0to1[view], p0), K1[view])
-    if y < out_cell_keep.shape[1] and x < out_cell_keep.shape[2]:
-        d01 = perturb_depth_value(depth_rel[src, y, x + 1], a, b, eps)
-        d10 = perturb_depth_value(depth_rel[src, y + 1, x], a, b, eps)
-        d11 = perturb_depth_value(depth_rel[src, y + 1, x + 1], a, b, eps)
+    out_screen[vertex] = project_point(transform_point(T_0to1[view], p0), K1[view])
+    if y < height - 1 and x < width - 1:
+        d01 = perturb_depth_value(depth_rel[src + 1], a, b, eps)
+        d10 = perturb_depth_value(depth_rel[src + width], a, b, eps)
+        d11 = perturb_depth_value(depth_rel[src + width + 1], a, b, eps)
         edge = is_depth_edge(d00, d01, d10, d11, rtol)
-        out_cell_keep[view, y, x] = wp.uint8(0) if edge else wp.uint8(1)
+        out_cell_keep[(view * (height - 1) + y) * (width - 1) + x] = wp.uint8(0) if edge else wp.uint8(1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,9 +386,9 @@ def grid_from_relative_depth(
     alpha_w, beta_w, k0, t01, k1 = arrays
     wp.launch(
         grid_from_relative_depth_kernel,
-        dim=shape,
-        inputs=[d, int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w, float(eps), k0, t01, k1, float(rtol)],
-        outputs=[depth0, screen, cells],
+        dim=flat_launch_size("depth_rel", shape),
+        inputs=[d.flatten(), grid_index(shape[1], shape[2]), int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w, float(eps), k0, t01, k1, float(rtol)],
+        outputs=[depth0.flatten(), screen.flatten(), cells.flatten()],
         device=device,
     )
     return depth0, screen, cells

@@ -29,6 +29,11 @@ triangle's set-up from the lane that made it (register shuffles), so a warp runs
 ⌈pooled pixels / 32⌉ rounds rather than its largest box. Both draw in int32,
 for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a
 launch that gives each one many threads, and those threads test only the rows' spans.
+
+The kernels take flat arrays (a (B, H, W) grid as B·H·W elements, with H and W as arguments):
+Warp indexes a 3-D array with a negative-index wrap and a 64-bit stride product per dimension,
+which made integer arithmetic most of these kernels' instructions; one int32 flat index serves
+every array of a grid. The launch functions take and return (B, H, W) arrays as before.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
+from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -51,7 +57,7 @@ SUBPIXEL_BITS = 8  # sub-pixel bits for coverage
 SUBPIXEL_SCALE = float(1 << SUBPIXEL_BITS)
 GUARD_PX = 1048576.0  # triangles with a vertex beyond ±2^20 px are dropped (keeps int64 products exact)
 RASTER_LANES = 64  # threads per large triangle in rasterize_large_kernel (CUDA)
-SMALL_EXTENT_PX = 64  # triangles whose corners span less (in x and y) are drawn by the balanced pass in int32
+SMALL_EXTENT_PX = 64  # triangles whose corners span less (in x and y) are drawn box pixel by box pixel in int32
 NARROW_COLUMNS = 4  # a box whose last and first columns differ by at least this has its rows narrowed
 RASTER_GROUPS = 8192  # triangle groups of its launch (RASTER_LANES threads each), striding over the queue (CUDA)
 EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -86,18 +92,6 @@ def grid_triangle_cols(j: int, k: int) -> wp.vec3i:
 
 
 @wp.func
-def view_row_col(index: int, rows: int, cols: int) -> wp.vec3i:
-    """(view, row, column) of ``index`` into a (B, rows, cols) grid flattened row-major, in int32,
-    for a kernel launched flat (the warp schedule, whose lanes must be whole warps, and the
-    overflow launch's threads striding over the cells)."""
-    per_view = rows * cols
-    view = index // per_view
-    rest = index - view * per_view
-    row = rest // cols
-    return wp.vec3i(view, row, rest - row * cols)
-
-
-@wp.func
 def edge_function(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64, px: wp.int64, py: wp.int64) -> wp.int64:
     """Twice the signed area of (a, b, p): > 0 when p is on the left of a→b (y down, x right)."""
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
@@ -118,11 +112,12 @@ def edge_includes(w: wp.int64, dx: wp.int64, dy: wp.int64, boundary: bool) -> bo
 
 
 @wp.func
-def is_boundary_cell(cell_keep: wp.array3d(dtype=wp.uint8), view: int, i: int, j: int) -> bool:
-    """Whether the cell across an edge is missing (outside the grid or culled)."""
-    if i < 0 or j < 0 or i >= cell_keep.shape[1] or j >= cell_keep.shape[2]:
+def is_boundary_cell(cell_keep: wp.array(dtype=wp.uint8), height: int, width: int, view: int, i: int, j: int) -> bool:
+    """Whether the cell across an edge is missing (outside the grid or culled); ``cell_keep`` is
+    the flat (B·(H−1)·(W−1)) cell mask of a grid of H×W vertices."""
+    if i < 0 or j < 0 or i >= height - 1 or j >= width - 1:
         return True
-    return cell_keep[view, i, j] == wp.uint8(0)
+    return cell_keep[(view * (height - 1) + i) * (width - 1) + j] == wp.uint8(0)
 
 
 @wp.func
@@ -221,8 +216,9 @@ def setup_grid_triangle(
     a: wp.vec3,
     b: wp.vec3,
     c: wp.vec3,
-    cell_keep: wp.array3d(dtype=wp.uint8),
+    cell_keep: wp.array(dtype=wp.uint8),
     near: float,
+    height: int,
     width: int,
     height1: int,
     width1: int,
@@ -233,7 +229,8 @@ def setup_grid_triangle(
 ) -> TriangleSetup:
     """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, z in view 1) are
     given; ``valid`` is 0 when it reaches the near plane, lies beyond the guard band, has zero
-    snapped area or misses view 1. ``width`` is the grid's (view 0's) width."""
+    snapped area or misses view 1. ``height`` × ``width`` is the grid's (view 0's) size and
+    ``cell_keep`` its flat cell mask."""
     t = TriangleSetup()
     t.valid = 0
     if a[2] < near or b[2] < near or c[2] < near:
@@ -258,11 +255,11 @@ def setup_grid_triangle(
     t.boundary_bc = 0
     t.boundary_ca = 0
     if k == 0:  # a→b top, b→c diagonal, c→a left
-        t.boundary_ab = int(is_boundary_cell(cell_keep, view, i - 1, j))
-        t.boundary_ca = int(is_boundary_cell(cell_keep, view, i, j - 1))
+        t.boundary_ab = int(is_boundary_cell(cell_keep, height, width, view, i - 1, j))
+        t.boundary_ca = int(is_boundary_cell(cell_keep, height, width, view, i, j - 1))
     else:  # a→b right, b→c bottom, c→a diagonal
-        t.boundary_ab = int(is_boundary_cell(cell_keep, view, i, j + 1))
-        t.boundary_bc = int(is_boundary_cell(cell_keep, view, i + 1, j))
+        t.boundary_ab = int(is_boundary_cell(cell_keep, height, width, view, i, j + 1))
+        t.boundary_bc = int(is_boundary_cell(cell_keep, height, width, view, i + 1, j))
     # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact)
     t.x0 = wp.max(0, (wp.min(wp.min(t.ax, t.bx), t.cx) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
     t.x1 = wp.min(width1 - 1, wp.max(wp.max(t.ax, t.bx), t.cx) >> SUBPIXEL_BITS)
@@ -287,9 +284,11 @@ def setup_grid_triangle(
 
 @wp.func
 def load_grid_triangle(
-    screen: wp.array3d(dtype=wp.vec3),
-    cell_keep: wp.array3d(dtype=wp.uint8),
+    screen: wp.array(dtype=wp.vec3),
+    cell_keep: wp.array(dtype=wp.uint8),
     near: float,
+    height: int,
+    width: int,
     height1: int,
     width1: int,
     view: int,
@@ -297,18 +296,19 @@ def load_grid_triangle(
     j: int,
     k: int,
 ) -> TriangleSetup:
-    """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from ``screen``;
-    ``valid`` is 0 as well when the cell is culled."""
-    if cell_keep[view, i, j] == wp.uint8(0):
+    """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from the flat
+    (B·H·W) ``screen``; ``valid`` is 0 as well when the cell is culled."""
+    if cell_keep[(view * (height - 1) + i) * (width - 1) + j] == wp.uint8(0):
         t = TriangleSetup()
         t.valid = 0
         return t
     rows = grid_triangle_rows(i, k)
     cols = grid_triangle_cols(j, k)
-    a = screen[view, rows[0], cols[0]]
-    b = screen[view, rows[1], cols[1]]
-    c = screen[view, rows[2], cols[2]]
-    return setup_grid_triangle(a, b, c, cell_keep, near, screen.shape[2], height1, width1, view, i, j, k)
+    base = view * height
+    a = screen[(base + rows[0]) * width + cols[0]]
+    b = screen[(base + rows[1]) * width + cols[1]]
+    c = screen[(base + rows[2]) * width + cols[2]]
+    return setup_grid_triangle(a, b, c, cell_keep, near, height, width, height1, width1, view, i, j, k)
 
 
 @wp.func
@@ -347,33 +347,37 @@ def offer_depth(
     origin: wp.vec2,
     inv_depth: wp.vec3,
     tri: wp.uint64,
-    view: int,
+    view_first: int,
+    width1: int,
     px: int,
     py: int,
     count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
-    """Offer triangle ``tri``'s depth at a covered pixel centre (px, py) to the nearest-wins key.
+    """Offer triangle ``tri``'s depth at a covered pixel centre (px, py) to the nearest-wins key
+    of the flat (B·H1·W1) ``out_keys``, whose view starts at ``view_first`` (view · H1 · W1).
     Every pass computes it this way, so the key does not depend on which pass drew the pixel."""
     z = plane_depth(origin, inv_depth, px, py)
     if z > 0.0 and z < 3.0e38:
         key = (wp.uint64(float_bits(z)) << _SHIFT) | tri
-        wp.atomic_min(out_keys, view, py, px, key)
+        pixel = view_first + py * width1 + px
+        wp.atomic_min(out_keys, pixel, key)
         if count_hits != 0:
-            wp.atomic_add(out_hits, view, py, px, 1)
+            wp.atomic_add(out_hits, pixel, 1)
 
 
 @wp.func
 def draw_row(
     t: TriangleSetup,
-    view: int,
+    view_first: int,
+    width1: int,
     first: int,
     last: int,
     py: int,
     count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
     """Test pixels first … last of row py; the edge values step by exact integer additions."""
     ties = edge_ties(t)
@@ -387,7 +391,7 @@ def draw_row(
         if (e0 > zero or (e0 == zero and ties[0] != 0)) and (e1 > zero or (e1 == zero and ties[1] != 0)) and (
             e2 > zero or (e2 == zero and ties[2] != 0)
         ):
-            offer_depth(t.origin, t.inv_depth, t.tri, view, px, py, count_hits, out_keys, out_hits)
+            offer_depth(t.origin, t.inv_depth, t.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
         e0 += step[0]
         e1 += step[1]
         e2 += step[2]
@@ -438,24 +442,25 @@ def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
 @wp.func
 def draw_triangle_rows(
     t: TriangleSetup,
-    view: int,
+    view_first: int,
+    width1: int,
     first_row: int,
     row_step: int,
     count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
     """Test the pixels of rows first_row, first_row + row_step, … of the triangle's box."""
     py = first_row
     while py <= t.y1:
         cols = row_columns(t, py)
-        draw_row(t, view, cols[0], cols[1], py, count_hits, out_keys, out_hits)
+        draw_row(t, view_first, width1, cols[0], cols[1], py, count_hits, out_keys, out_hits)
         py += row_step
 
 
 @wp.struct
 class PixelSetup:
-    """A small triangle as the balanced pass tests it, in few registers: its oriented edge
+    """A small triangle as the box-pixel test sees it, in few registers: its oriented edge
     functions as exact int32 planes over its box, E_k(px, py) = at_box[k] + step_x[k]·(px − x0) +
     step_y[k]·(py − y0) (``fits_pixel_pass`` keeps every value below 2^31), the fill rule's
     tie-break per edge (bit k of ``ties``), the box's first pixel and last column, and the depth
@@ -537,7 +542,7 @@ def covers_pixel(p: PixelSetup, px: int, py: int) -> bool:
 
 @wp.func
 def box_pixels(t: TriangleSetup) -> wp.int64:
-    """Pixels in the triangle's box (what the balanced pass tests for it)."""
+    """Pixels in the triangle's box (what the box-pixel test tests for it)."""
     return wp.int64(t.x1 - t.x0 + 1) * wp.int64(t.y1 - t.y0 + 1)
 
 
@@ -580,14 +585,14 @@ def next_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> i
 
 @wp.func
 def draw_box_pixels(
-    t: TriangleSetup, view: int, count_hits: int, out_keys: wp.array3d(dtype=wp.uint64), out_hits: wp.array3d(dtype=wp.int32)
+    t: TriangleSetup, view_first: int, width1: int, count_hits: int, out_keys: wp.array(dtype=wp.uint64), out_hits: wp.array(dtype=wp.int32)
 ):
     """Test every pixel of a small triangle's box (one that ``fits_pixel_pass``) in int32."""
     p = pixel_setup(t)
     for py in range(t.y0, t.y1 + 1):
         for px in range(t.x0, t.x1 + 1):
             if covers_pixel(p, px, py):
-                offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+                offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
 
 
 # Warp-level cooperation for the one-pass schedule. On CUDA a warp is 32 lanes; Warp's CPU backend
@@ -675,10 +680,11 @@ def draw_warp_pixels(
     p: PixelSetup,
     n: int,
     direct: int,
-    view: int,
+    view_first: int,
+    width1: int,
     count_hits: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
     """The warp's lanes test the ``n`` box pixels of their triangles (row by row): each lane its
     own first ``direct``, in at most ``direct`` steps of the warp; then the rest together: lane
@@ -691,7 +697,7 @@ def draw_warp_pixels(
     for local in range(wp.min(n, direct)):
         pixel = box_pixel(p.x0, p.y0, box_width, local)
         if covers_pixel(p, pixel[0], pixel[1]):
-            offer_depth(p.origin, p.inv_depth, p.tri, view, pixel[0], pixel[1], count_hits, out_keys, out_hits)
+            offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, pixel[0], pixel[1], count_hits, out_keys, out_hits)
     n = wp.max(n - direct, 0)
     lanes = warp_lanes()
     lane = warp_lane()
@@ -728,9 +734,9 @@ def draw_warp_pixels(
             warp_read_float(p.inv_depth[0], owner), warp_read_float(p.inv_depth[1], owner), warp_read_float(p.inv_depth[2], owner)
         )
         q.tri = wp.uint64(warp_read_int(tri, owner))
-        owner_view = warp_read_int(view, owner)
+        owner_view_first = warp_read_int(view_first, owner)
         if covered:
-            offer_depth(q.origin, q.inv_depth, q.tri, owner_view, pixel[0], pixel[1], count_hits, out_keys, out_hits)
+            offer_depth(q.origin, q.inv_depth, q.tri, owner_view_first, width1, pixel[0], pixel[1], count_hits, out_keys, out_hits)
         base += lanes
 
 
@@ -765,18 +771,21 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
     rather than one flag, so the counting one keeps its few registers."""
 
     def count_cell_pixels_kernel(
-        screen: wp.array3d(dtype=wp.vec3),
-        cell_keep: wp.array3d(dtype=wp.uint8),
+        screen: wp.array(dtype=wp.vec3),
+        cell_keep: wp.array(dtype=wp.uint8),
+        cells: GridIndex,
+        height1: int,
+        width1: int,
         near: float,
         count_hits: int,
         direct_pixels: int,
         large_pixels: int,
         out_cell_pixels: wp.array(dtype=wp.int64),
-        out_cell_items: wp.array3d(dtype=wp.int32),
+        out_cell_items: wp.array(dtype=wp.int32),
         out_large: wp.array(dtype=wp.vec4i),
         out_large_count: wp.array(dtype=wp.int32),
-        out_keys: wp.array3d(dtype=wp.uint64),
-        out_hits: wp.array3d(dtype=wp.int32),
+        out_keys: wp.array(dtype=wp.uint64),
+        out_hits: wp.array(dtype=wp.int32),
     ):
         # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels is drawn
         # here, with the set-up this pass makes anyway (the CPU's default, which saves the second
@@ -785,16 +794,21 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
         # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
         # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
         # large-triangle queue instead (``rasterize_overflow_kernel`` says what a full queue does).
-        view, i, j = wp.tid()
-        cell = (view * cell_keep.shape[1] + i) * cell_keep.shape[2] + j
+        cell = wp.tid()
+        vij = unravel_grid_index(cells, cell)
+        view = vij[0]
+        i = vij[1]
+        j = vij[2]
+        height = cells.rows + 1
+        width = cells.cols + 1
         n = wp.int64(0)
         items = int(0)
-        if cell_keep[view, i, j] != wp.uint8(0):
-            p00 = screen[view, i, j]
-            p01 = screen[view, i, j + 1]
-            p10 = screen[view, i + 1, j]
-            p11 = screen[view, i + 1, j + 1]
-            width = screen.shape[2]
+        if cell_keep[cell] != wp.uint8(0):
+            corner = (view * height + i) * width + j
+            p00 = screen[corner]
+            p01 = screen[corner + 1]
+            p10 = screen[corner + width]
+            p11 = screen[corner + width + 1]
             for k in range(2):
                 # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
                 # k = 1: p01, p11, p10
@@ -803,7 +817,7 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
                 if k == 1:
                     a = p01
                     b = p11
-                t = setup_grid_triangle(a, b, p10, cell_keep, near, width, out_keys.shape[1], out_keys.shape[2], view, i, j, k)
+                t = setup_grid_triangle(a, b, p10, cell_keep, near, height, width, height1, width1, view, i, j, k)
                 if t.valid != 0:
                     if not is_pixel_pass_triangle(t, large_pixels):
                         queue_large_triangle(out_large, out_large_count, view, i, j, k)
@@ -813,14 +827,14 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
                         if wp.static(draw):  # the counting kernel has no drawing code at all
                             draw_now = pixels <= wp.int64(direct_pixels)
                         if draw_now:
-                            draw_box_pixels(t, view, count_hits, out_keys, out_hits)
+                            draw_box_pixels(t, view * height1 * width1, width1, count_hits, out_keys, out_hits)
                         else:
                             if k == 0:
                                 items = items | (int(pixels) << 4)
                             n += pixels
                             items = items | (1 << k)
         out_cell_pixels[cell] = n
-        out_cell_items[view, i, j] = items
+        out_cell_items[cell] = items
 
     _name_variant(count_cell_pixels_kernel, "count_and_draw_cell_pixels_kernel" if draw else "count_cell_pixels_kernel", max_registers)
     return wp.kernel(count_cell_pixels_kernel, module=module, **_kernel_options(module, max_registers))
@@ -834,16 +848,19 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
     """Pass 2's kernel (a factory, as ``_count_cell_pixels``, for register-capped variants)."""
 
     def rasterize_box_pixels_kernel(
-        screen: wp.array3d(dtype=wp.vec3),
-        cell_keep: wp.array3d(dtype=wp.uint8),
+        screen: wp.array(dtype=wp.vec3),
+        cell_keep: wp.array(dtype=wp.uint8),
+        cells: GridIndex,
+        height1: int,
+        width1: int,
         near: float,
         count_hits: int,
         chunk: wp.int64,
         n_threads: int,
-        cell_items: wp.array3d(dtype=wp.int32),
+        cell_items: wp.array(dtype=wp.int32),
         cell_ends: wp.array(dtype=wp.int64),
-        out_keys: wp.array3d(dtype=wp.uint64),
-        out_hits: wp.array3d(dtype=wp.int32),
+        out_keys: wp.array(dtype=wp.uint64),
+        out_hits: wp.array(dtype=wp.int32),
     ):
         # Pass 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
         # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels of it, found
@@ -854,12 +871,10 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
         tid = wp.tid()
         n_cells = cell_ends.shape[0]
         total = cell_ends[n_cells - 1]
-        per_view = cell_keep.shape[1] * cell_keep.shape[2]
-        cols = cell_keep.shape[2]
-        height1 = out_keys.shape[1]
-        width1 = out_keys.shape[2]
+        height = cells.rows + 1
+        width = cells.cols + 1
         p = PixelSetup()
-        view = int(0)
+        view_first = int(0)
         px = int(0)
         py = int(0)
         q = wp.int64(tid)
@@ -875,18 +890,19 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
                     begin = wp.int64(0)
                     if c > 0:
                         begin = cell_ends[c - 1]
-                    view = c // per_view
-                    rest = c - view * per_view
-                    i = rest // cols
-                    j = rest - i * cols
-                    items = cell_items[view, i, j]
+                    vij = unravel_grid_index(cells, c)
+                    view = vij[0]
+                    i = vij[1]
+                    j = vij[2]
+                    view_first = view * height1 * width1
+                    items = cell_items[c]
                     offset = item - begin
                     first = wp.int64(items >> 4)  # triangle 0's pixels (0 unless bit 0)
                     k = int(0)
                     if offset >= first:  # the pixel is triangle 1's
                         k = 1
                         offset -= first
-                    t = load_grid_triangle(screen, cell_keep, near, height1, width1, view, i, j, k)
+                    t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, view, i, j, k)
                     pixels = box_pixels(t)
                     p = pixel_setup(t)
                     # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32
@@ -896,7 +912,7 @@ def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) 
                     py = pixel[1]
                     triangle_end = item + pixels - offset
                 if covers_pixel(p, px, py):
-                    offer_depth(p.origin, p.inv_depth, p.tri, view, px, py, count_hits, out_keys, out_hits)
+                    offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
                 item += wp.int64(1)
                 px += 1
                 if px > p.x1:
@@ -912,19 +928,23 @@ rasterize_box_pixels_kernel = _rasterize_box_pixels()
 
 
 def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
-    """The one-pass schedule's kernel (a factory, as ``_count_cell_pixels``, for register caps)."""
+    """The drawing kernel (a factory, for register-capped variants in modules of their own)."""
 
     def rasterize_triangles_kernel(
-        screen: wp.array3d(dtype=wp.vec3),
-        cell_keep: wp.array3d(dtype=wp.uint8),
+        screen: wp.array(dtype=wp.vec3),
+        cell_keep: wp.array(dtype=wp.uint8),
+        cells: GridIndex,
+        n_views: int,
+        height1: int,
+        width1: int,
         near: float,
         count_hits: int,
         direct_pixels: int,
         large_pixels: int,
         out_large: wp.array(dtype=wp.vec4i),
         out_large_count: wp.array(dtype=wp.int32),
-        out_keys: wp.array3d(dtype=wp.uint64),
-        out_hits: wp.array3d(dtype=wp.int32),
+        out_keys: wp.array(dtype=wp.uint64),
+        out_hits: wp.array(dtype=wp.int32),
     ):
         # One thread per triangle, the two of a cell side by side (the launch is rounded up to
         # whole warps; the extra lanes have none), each set up once, and the warp's 32 triangles
@@ -934,22 +954,25 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         # (kernel_registers.py at fc234b5 and 7b2f275), probably because the compiler overlapped
         # the second triangle's set-up with the first's drawing. A triangle whose box exceeds
         # ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is queued instead
-        # (out_large_count counts every one, queued or not).
+        # (out_large_count counts every one, queued or not). The arrays are flat (B·H·W etc.):
+        # an index into a 3-D array costs three wraps and three 64-bit stride products per access.
         index = wp.tid()
         k = index & 1
-        vij = view_row_col(index >> 1, cell_keep.shape[1], cell_keep.shape[2])
+        vij = unravel_grid_index(cells, index >> 1)
         view = vij[0]
+        height = cells.rows + 1
+        width = cells.cols + 1
         n = int(0)
         p = PixelSetup()
-        if view < cell_keep.shape[0]:
-            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], view, vij[1], vij[2], k)
+        if view < n_views:
+            t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, view, vij[1], vij[2], k)
             if t.valid != 0:
                 if is_pixel_pass_triangle(t, large_pixels):
                     n = int(box_pixels(t))
                     p = pixel_setup(t)
                 else:
                     queue_large_triangle(out_large, out_large_count, view, vij[1], vij[2], k)
-        draw_warp_pixels(p, n, direct_pixels, view, count_hits, out_keys, out_hits)
+        draw_warp_pixels(p, n, direct_pixels, view * height1 * width1, width1, count_hits, out_keys, out_hits)
 
     _name_variant(rasterize_triangles_kernel, "rasterize_triangles_kernel", max_registers)
     return wp.kernel(rasterize_triangles_kernel, module=module, **_kernel_options(module, max_registers))
@@ -960,16 +983,19 @@ rasterize_triangles_kernel = _rasterize_triangles()
 
 @wp.kernel
 def rasterize_large_kernel(
-    screen: wp.array3d(dtype=wp.vec3),
-    cell_keep: wp.array3d(dtype=wp.uint8),
+    screen: wp.array(dtype=wp.vec3),
+    cell_keep: wp.array(dtype=wp.uint8),
+    cells: GridIndex,
+    height1: int,
+    width1: int,
     near: float,
     count_hits: int,
     large: wp.array(dtype=wp.vec4i),
     large_count: wp.array(dtype=wp.int32),
     n_groups: int,
     n_lanes: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
     # ``n_lanes`` threads per queued triangle, each taking every n_lanes-th row of its box,
     # narrowed to the row's span: a magnified sliver (a vertex near the near plane can make a box
@@ -977,30 +1003,35 @@ def rasterize_large_kernel(
     # (dim = (n_groups, n_lanes)) that stride over the queue, so its size does not follow the
     # capacity; on the CPU one group of one lane walks the whole queue.
     group, lane = wp.tid()
+    height = cells.rows + 1
+    width = cells.cols + 1
     n_queued = large_count[0]
     if n_queued > large.shape[0]:
         return  # the queue overflowed: rasterize_overflow_kernel draws every large triangle
     slot = group
     while slot < n_queued:
         e = large[slot]
-        t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], e[0], e[1], e[2], e[3])
+        t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, e[0], e[1], e[2], e[3])
         if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
-            draw_triangle_rows(t, e[0], t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
+            draw_triangle_rows(t, e[0] * height1 * width1, width1, t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
         slot += n_groups
 
 
 @wp.kernel
 def rasterize_overflow_kernel(
-    screen: wp.array3d(dtype=wp.vec3),
-    cell_keep: wp.array3d(dtype=wp.uint8),
+    screen: wp.array(dtype=wp.vec3),
+    cell_keep: wp.array(dtype=wp.uint8),
+    cells: GridIndex,
+    height1: int,
+    width1: int,
     near: float,
     count_hits: int,
     large_pixels: int,
     large_count: wp.array(dtype=wp.int32),
     capacity: int,
     n_threads: int,
-    out_keys: wp.array3d(dtype=wp.uint64),
-    out_hits: wp.array3d(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
 ):
     # When more triangles were large than the queue holds (large_count counts every one), this
     # launch draws them all, with the rows' spans, by a fixed grid of threads striding over the
@@ -1009,12 +1040,14 @@ def rasterize_overflow_kernel(
     # 0.24 ms at B = 64, 512² on an H100 to find nothing).
     if large_count[0] <= capacity:
         return
-    for cell in range(wp.tid(), cell_keep.shape[0] * cell_keep.shape[1] * cell_keep.shape[2], n_threads):
-        vij = view_row_col(cell, cell_keep.shape[1], cell_keep.shape[2])
+    height = cells.rows + 1
+    width = cells.cols + 1
+    for cell in range(wp.tid(), cell_keep.shape[0], n_threads):
+        vij = unravel_grid_index(cells, cell)
         for k in range(2):
-            t = load_grid_triangle(screen, cell_keep, near, out_keys.shape[1], out_keys.shape[2], vij[0], vij[1], vij[2], k)
+            t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, vij[0], vij[1], vij[2], k)
             if t.valid != 0 and not is_pixel_pass_triangle(t, large_pixels):
-                draw_triangle_rows(t, vij[0], t.y0, 1, count_hits, out_keys, out_hits)
+                draw_triangle_rows(t, vij[0] * height1 * width1, width1, t.y0, 1, count_hits, out_keys, out_hits)
 
 
 @wp.func
@@ -1028,27 +1061,37 @@ def decode_triangle(key: wp.uint64, width: int) -> wp.vec3i:
 
 @wp.kernel
 def resolve_pixels_kernel(
-    keys: wp.array3d(dtype=wp.uint64),
-    screen: wp.array3d(dtype=wp.vec3),
-    depth0: wp.array3d(dtype=float),
-    attributes: wp.array4d(dtype=float),
+    keys: wp.array(dtype=wp.uint64),
+    screen: wp.array(dtype=wp.vec3),
+    depth0: wp.array(dtype=float),
+    attributes: wp.array(dtype=float),
+    height: int,
+    width: int,
+    target: GridIndex,
     attributes_shared: int,
     n_channels: int,
-    out_valid: wp.array3d(dtype=wp.uint8),
-    out_depth: wp.array3d(dtype=float),
-    out_corr: wp.array3d(dtype=wp.vec2),
-    out_attributes: wp.array4d(dtype=float),
+    out_valid: wp.array(dtype=wp.uint8),
+    out_depth: wp.array(dtype=float),
+    out_corr: wp.array(dtype=wp.vec2),
+    out_attributes: wp.array(dtype=float),
 ):
-    view, y, x = wp.tid()
-    key = keys[view, y, x]
+    # one thread per pixel of view 1 (``target``: B, H1, W1), on flat arrays: keys and the
+    # outputs B·H1·W1 (·C), screen and depth0 B·H·W, attributes (1 or B)·H·W·C (an index into a
+    # 3-D array costs three wraps and three 64-bit stride products per access; one flat index
+    # serves every array of its grid)
+    pixel = wp.tid()
+    vyx = unravel_grid_index(target, pixel)
+    view = vyx[0]
+    y = vyx[1]
+    x = vyx[2]
+    key = keys[pixel]
     if key == _EMPTY:
-        out_valid[view, y, x] = wp.uint8(0)
-        out_depth[view, y, x] = 0.0
-        out_corr[view, y, x] = wp.vec2(wp.nan, wp.nan)
+        out_valid[pixel] = wp.uint8(0)
+        out_depth[pixel] = 0.0
+        out_corr[pixel] = wp.vec2(wp.nan, wp.nan)
         for ch in range(n_channels):
-            out_attributes[view, y, x, ch] = 0.0
+            out_attributes[pixel * n_channels + ch] = 0.0
         return
-    width = screen.shape[2]
     ijk = decode_triangle(key, width)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
@@ -1058,72 +1101,93 @@ def resolve_pixels_kernel(
     cb = cols[1]
     rc = rows[2]
     cc = cols[2]
-    a = screen[view, ra, ca]
-    b = screen[view, rb, cb]
-    c = screen[view, rc, cc]
+    base = view * height
+    va = (base + ra) * width + ca
+    vb = (base + rb) * width + cb
+    vc = (base + rc) * width + cc
+    a = screen[va]
+    b = screen[vb]
+    c = screen[vc]
     w = perspective_weights(screen_barycentrics(a, b, c, float(x), float(y)), a, b, c)
     # Source-image-plane barycentrics: the surface point projects into view 0 at Σ μ_i q_i with
     # μ_i ∝ w_i · z0_i, so attributes are interpolated linearly in the source image, where they live.
-    ma = w[0] * depth0[view, ra, ca]
-    mb = w[1] * depth0[view, rb, cb]
-    mc = w[2] * depth0[view, rc, cc]
+    ma = w[0] * depth0[va]
+    mb = w[1] * depth0[vb]
+    mc = w[2] * depth0[vc]
     inv_m = 1.0 / (ma + mb + mc)
     ma = ma * inv_m
     mb = mb * inv_m
     mc = mc * inv_m
-    out_valid[view, y, x] = wp.uint8(1)
-    out_depth[view, y, x] = 1.0 / (w[0] + w[1] + w[2])
-    out_corr[view, y, x] = wp.vec2(
+    out_valid[pixel] = wp.uint8(1)
+    out_depth[pixel] = 1.0 / (w[0] + w[1] + w[2])
+    out_corr[pixel] = wp.vec2(
         float(ca) + mb * float(cb - ca) + mc * float(cc - ca), float(ra) + mb * float(rb - ra) + mc * float(rc - ra)
     )
-    src = view * (1 - attributes_shared)
+    shift = base * width * attributes_shared  # a shared map is view 0's
+    aa = (va - shift) * n_channels
+    ab = (vb - shift) * n_channels
+    ac = (vc - shift) * n_channels
+    first = pixel * n_channels
     for ch in range(n_channels):
-        out_attributes[view, y, x, ch] = ma * attributes[src, ra, ca, ch] + mb * attributes[src, rb, cb, ch] + mc * attributes[src, rc, cc, ch]
+        out_attributes[first + ch] = ma * attributes[aa + ch] + mb * attributes[ab + ch] + mc * attributes[ac + ch]
 
 
 @wp.kernel
 def resolve_source_visibility_kernel(
-    keys: wp.array3d(dtype=wp.uint64),
-    screen: wp.array3d(dtype=wp.vec3),
-    depth0: wp.array3d(dtype=float),
-    cell_keep: wp.array3d(dtype=wp.uint8),
+    keys: wp.array(dtype=wp.uint64),
+    screen: wp.array(dtype=wp.vec3),
+    depth0: wp.array(dtype=float),
+    cell_keep: wp.array(dtype=wp.uint8),
+    source: GridIndex,
+    height1: int,
+    width1: int,
     near: float,
     rtol: float,
-    out_corr: wp.array3d(dtype=wp.vec2),
-    out_visible: wp.array3d(dtype=wp.uint8),
+    out_corr: wp.array(dtype=wp.vec2),
+    out_visible: wp.array(dtype=wp.uint8),
 ):
-    view, y, x = wp.tid()
-    s = screen[view, y, x]
-    out_visible[view, y, x] = wp.uint8(0)
-    if depth0[view, y, x] <= 0.0 or s[2] < near:
-        out_corr[view, y, x] = wp.vec2(wp.nan, wp.nan)
+    # one thread per pixel of view 0 (``source``: B, H, W), on flat arrays (resolve_pixels_kernel says why)
+    vertex = wp.tid()
+    vyx = unravel_grid_index(source, vertex)
+    view = vyx[0]
+    y = vyx[1]
+    x = vyx[2]
+    height = source.rows
+    width = source.cols
+    s = screen[vertex]
+    out_visible[vertex] = wp.uint8(0)
+    if depth0[vertex] <= 0.0 or s[2] < near:
+        out_corr[vertex] = wp.vec2(wp.nan, wp.nan)
         return
-    out_corr[view, y, x] = wp.vec2(s[0], s[1])
-    height = screen.shape[1]
-    width = screen.shape[2]
+    out_corr[vertex] = wp.vec2(s[0], s[1])
     # the vertex is on the drawn surface only if one of its (up to four) cells is drawn
     drawn = int(0)
-    for i in range(wp.max(y - 1, 0), wp.min(y, height - 2) + 1):
-        for j in range(wp.max(x - 1, 0), wp.min(x, width - 2) + 1):
-            drawn = drawn + int(cell_keep[view, i, j])
-    height1 = keys.shape[1]
-    width1 = keys.shape[2]
+    cell = (view * (height - 1) + y) * (width - 1) + x  # the cell at its lower right (if any)
+    if y > 0 and x > 0:
+        drawn += int(cell_keep[cell - width])  # upper left: (y − 1, x − 1)
+    if y > 0 and x < width - 1:
+        drawn += int(cell_keep[cell - (width - 1)])
+    if y < height - 1 and x > 0:
+        drawn += int(cell_keep[cell - 1])
+    if y < height - 1 and x < width - 1:
+        drawn += int(cell_keep[cell])
     if not (drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5):
         return
-    key = keys[view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5))]  # nearest pixel, ties up
+    key = keys[(view * height1 + int(wp.floor(s[1] + 0.5))) * width1 + int(wp.floor(s[0] + 0.5))]  # nearest pixel, ties up
     if key == _EMPTY:
         return
     ijk = decode_triangle(key, width)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
-    a = screen[view, rows[0], cols[0]]
-    b = screen[view, rows[1], cols[1]]
-    c = screen[view, rows[2], cols[2]]
+    base = view * height
+    a = screen[(base + rows[0]) * width + cols[0]]
+    b = screen[(base + rows[1]) * width + cols[1]]
+    c = screen[(base + rows[2]) * width + cols[2]]
     # depth of the winning surface at the vertex's exact position, against the vertex's own depth
     w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
     z_surface = 1.0 / (w[0] + w[1] + w[2])
     if wp.abs(z_surface - s[2]) <= rtol * s[2]:
-        out_visible[view, y, x] = wp.uint8(1)
+        out_visible[vertex] = wp.uint8(1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1367,6 +1431,12 @@ def rasterize_grid(
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
     kernels = _pass_kernels(schedule, direct_pixels > 0, _register_cap(device, max_registers))
+    b, h, w = (int(v) for v in s.shape)
+    flat_launch_size("out", tuple(out.shape))  # the kernels index keys in int32
+    flat_launch_size("screen", tuple(s.shape))
+    n_cells = flat_launch_size("cell_keep", tuple(m.shape))
+    grid = [s.flatten(), m.flatten(), grid_index(h - 1, w - 1)]
+    keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
     if schedule == "warp":
         # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
         n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
@@ -1374,17 +1444,17 @@ def rasterize_grid(
         wp.launch(
             kernels[0],
             dim=threads,
-            inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
-            outputs=[ws.large, ws.large_count, out, hits],
+            inputs=[*grid, b, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+            outputs=[ws.large, ws.large_count, *keys_and_hits],
             device=device,
         )
     else:
         _allocate_balanced_buffers(ws)
         wp.launch(
             kernels[0],
-            dim=tuple(m.shape),
-            inputs=[s, m, float(near), count_hits, int(direct_pixels), int(large_pixels)],
-            outputs=[ws.cell_pixels, ws.cell_items, ws.large, ws.large_count, out, hits],
+            dim=n_cells,
+            inputs=[*grid, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+            outputs=[ws.cell_pixels, ws.cell_items.flatten(), ws.large, ws.large_count, *keys_and_hits],
             device=device,
         )
         wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
@@ -1395,8 +1465,8 @@ def rasterize_grid(
         wp.launch(
             kernels[1],
             dim=threads,
-            inputs=[s, m, float(near), count_hits, chunk, threads, ws.cell_items, ws.cell_ends],
-            outputs=[out, hits],
+            inputs=[*grid, h1, w1, float(near), count_hits, chunk, threads, ws.cell_items.flatten(), ws.cell_ends],
+            outputs=keys_and_hits,
             device=device,
         )
     capacity = ws.large.shape[0]
@@ -1404,8 +1474,8 @@ def rasterize_grid(
     wp.launch(
         rasterize_overflow_kernel,
         dim=overflow_threads,
-        inputs=[s, m, float(near), count_hits, int(large_pixels), ws.large_count, capacity, overflow_threads],
-        outputs=[out, hits],
+        inputs=[*grid, h1, w1, float(near), count_hits, int(large_pixels), ws.large_count, capacity, overflow_threads],
+        outputs=keys_and_hits,
         device=device,
     )
     if capacity > 0:
@@ -1413,8 +1483,8 @@ def rasterize_grid(
         wp.launch(
             rasterize_large_kernel,
             dim=(groups, lanes),
-            inputs=[s, m, float(near), count_hits, ws.large, ws.large_count, groups, lanes],
-            outputs=[out, hits],
+            inputs=[*grid, h1, w1, float(near), count_hits, ws.large, ws.large_count, groups, lanes],
+            outputs=keys_and_hits,
             device=device,
         )
     return out
@@ -1486,11 +1556,16 @@ def resolve_pixels(
         output(out.corr, "out.corr", (b, h1, w1), wp.vec2, device)
         output(out.attributes, "out.attributes", (b, h1, w1, n_channels), wp.float32, device)
     shared = int(attr is not None and attr.shape[0] == 1 and b > 1)
+    flat_launch_size("out.attributes", (b, h1, w1, max(n_channels, 1)))  # int32 flat indices
+    flat_launch_size("screen", tuple(s.shape))
+    if attr is not None:
+        flat_launch_size("attributes", tuple(attr.shape))
+    flat = [a if a is None else a.flatten() for a in (out.valid, out.depth, out.corr, out.attributes)]
     wp.launch(
         resolve_pixels_kernel,
-        dim=(b, h1, w1),
-        inputs=[k, s, d0, attr, shared, n_channels],
-        outputs=[out.valid, out.depth, out.corr, out.attributes],
+        dim=b * h1 * w1,
+        inputs=[k.flatten(), s.flatten(), d0.flatten(), None if attr is None else attr.flatten(), sizes["H"], sizes["W"], grid_index(h1, w1), shared, n_channels],
+        outputs=flat,
         device=device,
     )
     return out
@@ -1533,11 +1608,13 @@ def resolve_source_visibility(
     shape = (sizes["B"], sizes["H"], sizes["W"])
     corr = output(None if out is None else out[0], "out[0]", shape, wp.vec2, device)
     visible = output(None if out is None else out[1], "out[1]", shape, wp.uint8, device)
+    flat_launch_size("screen", shape)  # int32 flat indices
+    flat_launch_size("keys", tuple(k.shape))
     wp.launch(
         resolve_source_visibility_kernel,
-        dim=shape,
-        inputs=[k, s, d0, m, float(near), float(rtol)],
-        outputs=[corr, visible],
+        dim=int(np.prod(shape)),
+        inputs=[k.flatten(), s.flatten(), d0.flatten(), m.flatten(), grid_index(sizes["H"], sizes["W"]), sizes["H1"], sizes["W1"], float(near), float(rtol)],
+        outputs=[corr.flatten(), visible.flatten()],
         device=device,
     )
     return corr, visible
