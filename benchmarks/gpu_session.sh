@@ -8,6 +8,9 @@
 #   bash benchmarks/gpu_session.sh raster   (about two minutes: the rasteriser probe at B = 64, the
 #   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the
 #   CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
+#   bash benchmarks/gpu_session.sh short   (a lease of minutes: the stage at B = 64 under this package's
+#   defaults and warp schedule, then under each .device/alt* package, then the probe, the floors,
+#   the CPU/CUDA check and the kernel tests on cuda:0)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -46,35 +49,34 @@ if [ "$what" = raster ]; then
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
   # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)
-  # (.device/alt2, .device/alt3 likewise: more variants, same log)
+  # (.device/alt2 … likewise: more variants, same log)
   : > "$out/geometry_alt.txt"
-  for alt in .device/alt .device/alt2 .device/alt3; do
+  for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
     echo "# $alt" >> "$out/geometry_alt.txt"
     PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
-    # the warp-schedule-only variants also with the sweep's pick, when it is a warp schedule
-    if [ "$alt" != .device/alt ] && grep -q "schedule=warp" "$out/best_raster.txt" 2>/dev/null; then
+    # and with the sweep's pick, when it is a warp schedule (whose options every variant has)
+    if grep -q "schedule=warp" "$out/best_raster.txt" 2>/dev/null; then
       PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch \
         --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
     fi
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
-  timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py 2>&1 | tee "$out/tests.txt" | tail -6
+  timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
 if [ "$what" = short ]; then
   # for a lease of a few minutes: the stage at B = 64 first (this package's defaults, its warp
-  # schedule with direct_pixels 0 and 1, then each .device/alt* variant), then the probe, the
-  # floors, the CPU/CUDA check; every log comes back even when the call runs out of time
+  # schedule with direct_pixels 0 and 1, then each .device/alt* variant likewise), then the
+  # probe, the floors, the CPU/CUDA check; every log comes back even when the call runs out of time
   g="python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch"
   geo="$out/geometry_short.txt"; : > "$geo"
   for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
     echo "# this package ${options:-defaults}" >> "$geo"
     timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
   done
-  for alt in .device/alt3 .device/alt2 .device/alt; do
+  for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
-    for options in "" "direct_pixels=1"; do
-      [ "$alt" = .device/alt ] && [ -n "$options" ] && continue
+    for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
       echo "# $alt ${options:-defaults}" >> "$geo"
       PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
     done
@@ -82,7 +84,7 @@ if [ "$what" = short ]; then
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
-  PYTHONPATH=$PWD/.device/alt3:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee -a "$out/geometry_check.txt" | tail -3
+  timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log
