@@ -694,10 +694,15 @@ def draw_warp_pixels(
     shuffles where a direct step costs none; a lane with nothing left still takes part. Every
     lane of the warp must call it (``n`` may be 0)."""
     box_width = p.x1 - p.x0 + 1
-    for local in range(wp.min(n, direct)):
-        pixel = box_pixel(p.x0, p.y0, box_width, local)
-        if covers_pixel(p, pixel[0], pixel[1]):
-            offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, pixel[0], pixel[1], count_hits, out_keys, out_hits)
+    px = p.x0
+    py = p.y0
+    for _local in range(wp.min(n, direct)):  # row by row, stepping (no division per pixel)
+        if covers_pixel(p, px, py):
+            offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
+        px += 1
+        if px > p.x1:
+            px = p.x0
+            py += 1
     n = wp.max(n - direct, 0)
     lanes = warp_lanes()
     lane = warp_lane()
