@@ -241,7 +241,7 @@ def main():
                 if cuda:
                     ws = stage.workspace
                     n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
-                                                       ws.large, *(a for a in (getattr(ws, n, None) for n in ("cell_pixels", "cell_ends", "cell_items")) if a is not None)))
+                                                       ws.large, *(a for a in (ws.cell_pixels, ws.cell_ends, ws.cell_items) if a is not None)))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
                 if args.per_kernel:

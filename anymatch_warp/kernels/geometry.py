@@ -17,7 +17,7 @@ import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
-from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
+from anymatch_warp.kernels.grid_index import GridIndex, flat_grid_index, grid_index, unravel_grid_index
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -177,7 +177,7 @@ def grid_from_relative_depth_kernel(
         d10 = perturb_depth_value(depth_rel[src + width], a, b, eps)
         d11 = perturb_depth_value(depth_rel[src + width + 1], a, b, eps)
         edge = is_depth_edge(d00, d01, d10, d11, rtol)
-        out_cell_keep[(view * (height - 1) + y) * (width - 1) + x] = wp.uint8(0) if edge else wp.uint8(1)
+        out_cell_keep[flat_grid_index(view, y, x, height - 1, width - 1)] = wp.uint8(0) if edge else wp.uint8(1)
 
 
 # --------------------------------------------------------------------------------------------

@@ -46,6 +46,13 @@ def unravel_grid_index(grid: GridIndex, index: int) -> wp.vec3i:
     return wp.vec3i(view, row, rest - row * grid.cols)
 
 
+@wp.func
+def flat_grid_index(view: int, row: int, col: int, rows: int, cols: int) -> int:
+    """The flat row-major index of (view, row, col) in a (B, rows, cols) grid (the inverse of
+    ``unravel_grid_index``)."""
+    return (view * rows + row) * cols + col
+
+
 def division_magic(divisor: int) -> tuple[int, int]:
     """(m, s) with ⌊n / divisor⌋ = (n·m) >> s for every 0 ≤ n < 2^31, m < 2^32 (the module says why)."""
     d = int(divisor)

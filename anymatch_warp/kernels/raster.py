@@ -48,7 +48,7 @@ import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
-from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
+from anymatch_warp.kernels.grid_index import GridIndex, flat_grid_index, grid_index, unravel_grid_index
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -117,7 +117,7 @@ def is_boundary_cell(cell_keep: wp.array(dtype=wp.uint8), height: int, width: in
     the flat (B·(H−1)·(W−1)) cell mask of a grid of H×W vertices."""
     if i < 0 or j < 0 or i >= height - 1 or j >= width - 1:
         return True
-    return cell_keep[(view * (height - 1) + i) * (width - 1) + j] == wp.uint8(0)
+    return cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)] == wp.uint8(0)
 
 
 @wp.func
@@ -298,16 +298,15 @@ def load_grid_triangle(
 ) -> TriangleSetup:
     """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from the flat
     (B·H·W) ``screen``; ``valid`` is 0 as well when the cell is culled."""
-    if cell_keep[(view * (height - 1) + i) * (width - 1) + j] == wp.uint8(0):
+    if cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)] == wp.uint8(0):
         t = TriangleSetup()
         t.valid = 0
         return t
     rows = grid_triangle_rows(i, k)
     cols = grid_triangle_cols(j, k)
-    base = view * height
-    a = screen[(base + rows[0]) * width + cols[0]]
-    b = screen[(base + rows[1]) * width + cols[1]]
-    c = screen[(base + rows[2]) * width + cols[2]]
+    a = screen[flat_grid_index(view, rows[0], cols[0], height, width)]
+    b = screen[flat_grid_index(view, rows[1], cols[1], height, width)]
+    c = screen[flat_grid_index(view, rows[2], cols[2], height, width)]
     return setup_grid_triangle(a, b, c, cell_keep, near, height, width, height1, width1, view, i, j, k)
 
 
@@ -809,7 +808,7 @@ def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None
         n = wp.int64(0)
         items = int(0)
         if cell_keep[cell] != wp.uint8(0):
-            corner = (view * height + i) * width + j
+            corner = flat_grid_index(view, i, j, height, width)
             p00 = screen[corner]
             p01 = screen[corner + 1]
             p10 = screen[corner + width]
@@ -1106,10 +1105,9 @@ def resolve_pixels_kernel(
     cb = cols[1]
     rc = rows[2]
     cc = cols[2]
-    base = view * height
-    va = (base + ra) * width + ca
-    vb = (base + rb) * width + cb
-    vc = (base + rc) * width + cc
+    va = flat_grid_index(view, ra, ca, height, width)
+    vb = flat_grid_index(view, rb, cb, height, width)
+    vc = flat_grid_index(view, rc, cc, height, width)
     a = screen[va]
     b = screen[vb]
     c = screen[vc]
@@ -1128,7 +1126,7 @@ def resolve_pixels_kernel(
     out_corr[pixel] = wp.vec2(
         float(ca) + mb * float(cb - ca) + mc * float(cc - ca), float(ra) + mb * float(rb - ra) + mc * float(rc - ra)
     )
-    shift = base * width * attributes_shared  # a shared map is view 0's
+    shift = view * height * width * attributes_shared  # a shared map is view 0's
     aa = (va - shift) * n_channels
     ab = (vb - shift) * n_channels
     ac = (vc - shift) * n_channels
@@ -1167,7 +1165,7 @@ def resolve_source_visibility_kernel(
     out_corr[vertex] = wp.vec2(s[0], s[1])
     # the vertex is on the drawn surface only if one of its (up to four) cells is drawn
     drawn = int(0)
-    cell = (view * (height - 1) + y) * (width - 1) + x  # the cell at its lower right (if any)
+    cell = flat_grid_index(view, y, x, height - 1, width - 1)  # the cell at its lower right (if any)
     if y > 0 and x > 0:
         drawn += int(cell_keep[cell - width])  # upper left: (y − 1, x − 1)
     if y > 0 and x < width - 1:
@@ -1178,16 +1176,15 @@ def resolve_source_visibility_kernel(
         drawn += int(cell_keep[cell])
     if not (drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5):
         return
-    key = keys[(view * height1 + int(wp.floor(s[1] + 0.5))) * width1 + int(wp.floor(s[0] + 0.5))]  # nearest pixel, ties up
+    key = keys[flat_grid_index(view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5)), height1, width1)]  # nearest pixel, ties up
     if key == _EMPTY:
         return
     ijk = decode_triangle(key, width)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
-    base = view * height
-    a = screen[(base + rows[0]) * width + cols[0]]
-    b = screen[(base + rows[1]) * width + cols[1]]
-    c = screen[(base + rows[2]) * width + cols[2]]
+    a = screen[flat_grid_index(view, rows[0], cols[0], height, width)]
+    b = screen[flat_grid_index(view, rows[1], cols[1], height, width)]
+    c = screen[flat_grid_index(view, rows[2], cols[2], height, width)]
     # depth of the winning surface at the vertex's exact position, against the vertex's own depth
     w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
     z_surface = 1.0 / (w[0] + w[1] + w[2])
