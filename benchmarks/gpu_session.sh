@@ -10,7 +10,8 @@
 #   CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh short   (a lease of minutes: the stage at B = 64 under this package's
 #   defaults and warp schedule, then under each .device/alt* package, then the probe, the floors,
-#   the CPU/CUDA check and the kernel tests on cuda:0)
+#   the CPU/CUDA check and the kernel tests on cuda:0; short-stage and short-rest are its two halves,
+#   for two calls on the same warm machine)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -64,7 +65,7 @@ if [ "$what" = raster ]; then
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
-if [ "$what" = short ]; then
+if [ "$what" = short ] || [ "$what" = short-stage ]; then
   # for a lease of a few minutes: the stage at B = 64 first (this package's defaults, its warp
   # schedule with direct_pixels 0 and 1, then each .device/alt* variant likewise), then the
   # probe, the floors, the CPU/CUDA check; every log comes back even when the call runs out of time
@@ -81,6 +82,10 @@ if [ "$what" = short ]; then
       PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
     done
   done
+fi
+if [ "$what" = short ] || [ "$what" = short-rest ]; then
+  # (short-stage, then short-rest in the next call on the same warm machine: a machine taken back
+  # mid-call returns no log, so the first figures come back in a call of about a minute)
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
