@@ -26,10 +26,26 @@ from anymatch_warp.kernels import geometry, raster
 from anymatch_warp.pipeline.view import draw_view_params, intrinsics_from_focal, rotation_from_angles
 
 
-def make_inputs(size: int, n_views: int, seed: int = 0):
+DEPTHS = ("noisy", "scene")
+
+
+def make_inputs(size: int, n_views: int, seed: int = 0, depth: str = "noisy"):
+    """The stage's inputs for B = n_views views of one S×S image. ``depth``: "noisy", a smooth
+    surface with 5% per-pixel noise, whose depth edges cull about two thirds of the cells (the
+    figures of the performance notes until 2026-12-15); "scene", the exact depth of the embedded
+    demo scene 0 (boxes before a wall, as ``demo:N`` renders it: planes with few depth edges, so
+    nearly every cell is drawn, as with a photograph's smooth monocular depth)."""
     rng = np.random.default_rng(seed)
-    y, x = np.mgrid[:size, :size] / size
-    depth_rel = (0.55 + 0.3 * np.sin(5 * x + 1) * np.cos(4 * y) + 0.05 * rng.random((size, size))).astype(np.float32)
+    if depth == "scene":
+        from anymatch_warp.pipeline.demo import render_demo_scene
+        from anymatch_warp.pipeline.depth import normalise_depth
+
+        depth_rel = normalise_depth(render_demo_scene(0, size).depth[None])[0][0]
+    elif depth == "noisy":
+        y, x = np.mgrid[:size, :size] / size
+        depth_rel = (0.55 + 0.3 * np.sin(5 * x + 1) * np.cos(4 * y) + 0.05 * rng.random((size, size))).astype(np.float32)
+    else:
+        raise ValueError(f"depth: expected one of {DEPTHS}, got {depth!r}")
     image = rng.integers(0, 255, (size, size, 3)).astype(np.float32)
     params = [draw_view_params(rng) for _ in range(n_views)]
     K = np.stack([intrinsics_from_focal(p.f, size, size) for p in params]).astype(np.float32)
@@ -204,6 +220,8 @@ def main():
     ap.add_argument("--raster", nargs="*", default=[], metavar="OPTION=VALUE",
                     help="rasterize_grid options instead of its defaults, e.g. schedule=warp direct_pixels=1 max_registers=64 "
                          "(what probe_raster.py --best-out writes)")
+    ap.add_argument("--depth", choices=DEPTHS, default="noisy",
+                    help="the relative depth (make_inputs): noisy (two thirds of the cells culled) or scene (the demo scene: nearly all drawn)")
     args = ap.parse_args()
     raster_options = parse_raster_options(args.raster)
     wp.config.log_level = wp.LOG_WARNING
@@ -212,6 +230,7 @@ def main():
         args.batches, args.sizes = [1, 4], [128]
     devices = args.devices or (["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else []))
     print(f"# {time.strftime('%Y-%m-%d')}  warp {wp.__version__}  torch {torch.__version__}  {platform.processor() or platform.machine()}")
+    print(f"# depth: {args.depth}")
     if raster_options:
         print(f"# rasterize_grid options: {format_raster_options(raster_options)}")
     for dev in devices:
@@ -220,7 +239,7 @@ def main():
     rows = []
     for size in args.sizes:
         for b in args.batches:
-            inputs = make_inputs(size, b)
+            inputs = make_inputs(size, b, depth=args.depth)
             reference = None
             for dev in devices:
                 cuda = dev.startswith("cuda")
@@ -243,6 +262,7 @@ def main():
                     n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
                                                        ws.large, *(a for a in (ws.cell_pixels, ws.cell_ends, ws.cell_items) if a is not None)))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
+                mem += f"{', ' if mem else ''}{stage.cells.numpy().mean():.0%} of cells drawn"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
                 if args.per_kernel:
                     stage.run()  # the later steps read what the earlier ones wrote

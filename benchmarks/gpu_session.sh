@@ -71,9 +71,11 @@ if [ "$what" = short ] || [ "$what" = short-stage ]; then
   # probe, the floors, the CPU/CUDA check; every log comes back even when the call runs out of time
   g="python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch"
   geo="$out/geometry_short.txt"; : > "$geo"
-  for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
-    echo "# this package ${options:-defaults}" >> "$geo"
-    timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
+  for depth in noisy scene; do  # (bench_geometry.py --depth: two thirds of the cells culled, or nearly none)
+    for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
+      echo "# this package, depth $depth, ${options:-defaults}" >> "$geo"
+      timeout 60 $g --depth $depth ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
+    done
   done
   for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
