@@ -198,9 +198,6 @@ class TriangleSetup:
     origin: wp.vec2
     inv_depth: wp.vec3
     tri: wp.uint64
-    slope_ab: wp.float64
-    slope_bc: wp.float64
-    slope_ca: wp.float64
 
 
 @wp.func
@@ -244,6 +241,15 @@ def setup_grid_triangle(
     t.by = snap(b[1])
     t.cx = snap(c[0])
     t.cy = snap(c[1])
+    # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact);
+    # first, since about half the triangles of a view have no pixel centre in their box and
+    # need nothing more
+    t.x0 = wp.max(0, (wp.min(wp.min(t.ax, t.bx), t.cx) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
+    t.x1 = wp.min(width1 - 1, wp.max(wp.max(t.ax, t.bx), t.cx) >> SUBPIXEL_BITS)
+    t.y0 = wp.max(0, (wp.min(wp.min(t.ay, t.by), t.cy) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
+    t.y1 = wp.min(height1 - 1, wp.max(wp.max(t.ay, t.by), t.cy) >> SUBPIXEL_BITS)
+    if t.x0 > t.x1 or t.y0 > t.y1:
+        return t
     area = edge_function(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy))
     if area == wp.int64(0):
         return t
@@ -260,24 +266,10 @@ def setup_grid_triangle(
     else:  # a→b right, b→c bottom, c→a diagonal
         t.boundary_ab = int(is_boundary_cell(cell_keep, height, width, view, i, j + 1))
         t.boundary_bc = int(is_boundary_cell(cell_keep, height, width, view, i + 1, j))
-    # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact)
-    t.x0 = wp.max(0, (wp.min(wp.min(t.ax, t.bx), t.cx) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
-    t.x1 = wp.min(width1 - 1, wp.max(wp.max(t.ax, t.bx), t.cx) >> SUBPIXEL_BITS)
-    t.y0 = wp.max(0, (wp.min(wp.min(t.ay, t.by), t.cy) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
-    t.y1 = wp.min(height1 - 1, wp.max(wp.max(t.ay, t.by), t.cy) >> SUBPIXEL_BITS)
-    if t.x0 > t.x1 or t.y0 > t.y1:
-        return t
     # as screen_barycentrics and perspective_weights compute them, with the divisions hoisted
     t.origin = wp.vec2(a[0], a[1])
     t.inv_depth = inverse_depth_plane(a, b, c)
     t.tri = wp.uint64((i * (width - 1) + j) * 2 + k)
-    t.slope_ab = wp.float64(0.0)
-    t.slope_bc = wp.float64(0.0)
-    t.slope_ca = wp.float64(0.0)
-    if t.x1 - t.x0 >= NARROW_COLUMNS:  # rows will be narrowed: one division per edge, not per row
-        t.slope_ab = edge_slope(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by))
-        t.slope_bc = edge_slope(wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy))
-        t.slope_ca = edge_slope(wp.int64(t.cx), wp.int64(t.cy), wp.int64(t.ax), wp.int64(t.ay))
     t.valid = 1
     return t
 
@@ -417,10 +409,25 @@ def clip_row_to_edge(
 
 
 @wp.func
-def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
+def edge_slopes(t: TriangleSetup) -> wp.vec3d:
+    """dx/dy of the edges a→b, b→c, c→a (``edge_slope``) of a triangle whose rows ``row_columns``
+    narrows (a box of ``NARROW_COLUMNS`` columns or more; zeros otherwise): one division per
+    edge and triangle, not per row, and none in the small-triangle passes, which never narrow."""
+    if t.x1 - t.x0 < NARROW_COLUMNS:
+        return wp.vec3d()
+    return wp.vec3d(
+        edge_slope(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by)),
+        edge_slope(wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy)),
+        edge_slope(wp.int64(t.cx), wp.int64(t.cy), wp.int64(t.ax), wp.int64(t.ay)),
+    )
+
+
+@wp.func
+def row_columns(t: TriangleSetup, slopes: wp.vec3d, py: int) -> wp.vec2i:
     """First and last pixel column of row ``py`` of the triangle's box that can be covered: the
     box's columns, narrowed to the span the three edges allow when the box is wide (so a thin
-    slanted triangle tests about its own pixels, not its box). The exact test still decides."""
+    slanted triangle tests about its own pixels, not its box; ``slopes`` from ``edge_slopes``).
+    The exact test still decides."""
     if t.x1 - t.x0 < NARROW_COLUMNS:
         return wp.vec2i(t.x0, t.x1)
     sy = wp.int64(py) << _SUBPIXEL_BITS
@@ -432,9 +439,9 @@ def row_columns(t: TriangleSetup, py: int) -> wp.vec2i:
     by = wp.int64(t.by)
     cx = wp.int64(t.cx)
     cy = wp.int64(t.cy)
-    span = clip_row_to_edge(span, sg, ax, ay, bx, by, t.slope_ab, sy)
-    span = clip_row_to_edge(span, sg, bx, by, cx, cy, t.slope_bc, sy)
-    span = clip_row_to_edge(span, sg, cx, cy, ax, ay, t.slope_ca, sy)
+    span = clip_row_to_edge(span, sg, ax, ay, bx, by, slopes[0], sy)
+    span = clip_row_to_edge(span, sg, bx, by, cx, cy, slopes[1], sy)
+    span = clip_row_to_edge(span, sg, cx, cy, ax, ay, slopes[2], sy)
     return wp.vec2i(wp.max(t.x0, int(wp.ceil(span[0]))), wp.min(t.x1, int(wp.floor(span[1]))))
 
 
@@ -450,9 +457,10 @@ def draw_triangle_rows(
     out_hits: wp.array(dtype=wp.int32),
 ):
     """Test the pixels of rows first_row, first_row + row_step, … of the triangle's box."""
+    slopes = edge_slopes(t)
     py = first_row
     while py <= t.y1:
-        cols = row_columns(t, py)
+        cols = row_columns(t, slopes, py)
         draw_row(t, view_first, width1, cols[0], cols[1], py, count_hits, out_keys, out_hits)
         py += row_step
 
