@@ -88,9 +88,11 @@ fi
 if [ "$what" = short ] || [ "$what" = short-rest ]; then
   # (short-stage, then short-rest in the next call on the same warm machine: a machine taken back
   # mid-call returns no log, so the first figures come back in a call of about a minute)
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
-  timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee "$out/geometry_check.txt" | tail -3
+  # the probe's sweep on the demo scene's depth first (nearly every cell drawn, as with a photograph's), then on the noisy one
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 --depth scene --best-out "$out/best_raster.txt" > "$out/probe_scene.txt" 2>&1; head -40 "$out/probe_scene.txt"
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 --depth scene 2>&1 | tee "$out/probe_stage.txt" | tail -10
+  timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee "$out/geometry_check.txt" | tail -3
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
   timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then

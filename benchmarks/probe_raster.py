@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from anymatch_warp.kernels import raster
-from bench_geometry import WarpStage, format_raster_options, make_inputs, time_it
+from bench_geometry import DEPTHS, WarpStage, format_raster_options, make_inputs, time_it
 
 
 @wp.kernel
@@ -64,6 +64,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, nargs="+", default=[64])
+    ap.add_argument("--depth", choices=DEPTHS, default="noisy", help="the relative depth (bench_geometry.make_inputs)")
     ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
     ap.add_argument("--best-out", default=None, metavar="PATH",
                     help="write the fastest configuration with identical keys (of the last --views) as bench_geometry.py --raster options")
@@ -71,7 +72,7 @@ def main() -> None:
     wp.config.log_level = wp.LOG_WARNING
     size = args.size
     for b in args.views:
-        stage = WarpStage(args.device, *make_inputs(size, b))
+        stage = WarpStage(args.device, *make_inputs(size, b, depth=args.depth))
         stage.run()
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)

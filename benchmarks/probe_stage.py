@@ -20,7 +20,7 @@ import warp as wp
 
 from anymatch_warp.kernels import raster
 from anymatch_warp.kernels.grid_index import GridIndex, grid_index, unravel_grid_index
-from bench_geometry import WarpStage, make_inputs, time_it
+from bench_geometry import DEPTHS, WarpStage, make_inputs, time_it
 
 wp.set_module_options({"enable_backward": False})
 
@@ -100,6 +100,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, nargs="+", default=[64])
+    ap.add_argument("--depth", choices=DEPTHS, default="noisy", help="the relative depth (bench_geometry.make_inputs)")
     ap.add_argument("--device", default="cuda:0", help="cpu for a smoke run")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -114,7 +115,7 @@ def main() -> None:
     rate = gb / ms_kernel  # GB per ms
     del src, dst
     for b in args.views:
-        stage = WarpStage(args.device, *make_inputs(size, b))
+        stage = WarpStage(args.device, *make_inputs(size, b, depth=args.depth))
         stage.run()
         st, px = stage, stage.pixels
         vis_corr, vis = stage.source
