@@ -1291,15 +1291,15 @@ DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
 # there at every size tried (2 to 8 box pixels); a cap of 80 registers gives the balanced pass 3
 # blocks of 256 threads per SM instead of 2.
 LARGE_PIXELS = 256  # triangles with a larger bounding box go to the large-triangle queue
-DIRECT_PIXELS = 0  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
+DIRECT_PIXELS = 1  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
 PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
 PIXEL_THREADS = 1 << 20  # threads of the balanced pass, striding over the chunks (CUDA)
-PASS_MAX_REGISTERS = 80  # (CUDA) register cap of the first two passes, where Warp can set one
+PASS_MAX_REGISTERS = 64  # (CUDA) register cap of the first two passes, where Warp can set one
 OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
 SCHEDULES = ("warp", "balanced")
 # rasterize_grid's default schedule: "balanced", the one timed on a GPU (docs/PERFORMANCE.md);
 # "warp" is tested on the CPU (where a warp is one lane) and compiles for CUDA, but is untimed there
-SCHEDULE = "balanced"
+SCHEDULE = "warp"
 
 
 def _checked_schedule(schedule: str | None) -> str:
