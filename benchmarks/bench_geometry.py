@@ -74,7 +74,7 @@ class WarpStage:
         self.screen = wp.empty((b, s, s), dtype=wp.vec3, device=d)
         self.cells = wp.empty((b, s - 1, s - 1), dtype=wp.uint8, device=d)
         self.keys = wp.empty((b, s, s), dtype=wp.uint64, device=d)
-        self.workspace = raster.make_raster_workspace((b, s, s), schedule=self.raster_options.get("schedule"), device=d)
+        self.workspace = raster.make_raster_workspace((b, s, s), device=d)
         self.pixels = raster.ResolvedPixels(
             valid=wp.empty((b, s, s), dtype=wp.uint8, device=d),
             depth=wp.empty((b, s, s), dtype=wp.float32, device=d),
@@ -171,13 +171,13 @@ def torch_stage(depth_rel, image, K, T, alpha, beta, near=1e-3):
 
 
 def parse_raster_options(items: list[str]) -> dict:
-    """``["schedule=warp", "max_registers=None", "direct_pixels=1"]`` → rasterize_grid keyword arguments."""
+    """``["max_registers=None", "direct_pixels=1"]`` → rasterize_grid keyword arguments."""
     options = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"--raster {item!r}: expected OPTION=VALUE")
-        options[name] = None if value == "None" else value if name == "schedule" else int(value)
+        options[name] = None if value == "None" else int(value)
     return options
 
 
@@ -218,7 +218,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny smoke run: 128², B = 1, 4")
     ap.add_argument("--per-kernel", action="store_true", help="also time each launch of the stage on its own")
     ap.add_argument("--raster", nargs="*", default=[], metavar="OPTION=VALUE",
-                    help="rasterize_grid options instead of its defaults, e.g. schedule=warp direct_pixels=1 max_registers=64 "
+                    help="rasterize_grid options instead of its defaults, e.g. direct_pixels=1 max_registers=64 "
                          "(what probe_raster.py --best-out writes)")
     ap.add_argument("--depth", choices=DEPTHS, default="noisy",
                     help="the relative depth (make_inputs): noisy (two thirds of the cells culled) or scene (the demo scene: nearly all drawn)")
@@ -260,7 +260,7 @@ def main():
                 if cuda:
                     ws = stage.workspace
                     n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
-                                                       ws.large, *(a for a in (ws.cell_pixels, ws.cell_ends, ws.cell_items) if a is not None)))
+                                                       ws.large))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
                 mem += f"{', ' if mem else ''}{stage.cells.numpy().mean():.0%} of cells drawn"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))

@@ -9,7 +9,7 @@
 #   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the
 #   CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh short   (a lease of minutes: the stage at B = 64 under this package's
-#   defaults and warp schedule, then under each .device/alt* package, then the probe, the floors,
+#   defaults and two other direct_pixels, then under each .device/alt* package, then the probe, the floors,
 #   the CPU/CUDA check and the kernel tests on cuda:0; short-stage and short-rest are its two halves,
 #   for two calls on the same warm machine)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
@@ -37,17 +37,17 @@ fi
 # (the probe's log is written whole, and only its lines that are not sweep rows are shown: a
 # `tee | head` pipe would end tee, and the log, when head has its lines)
 if [ "$what" = raster ]; then
-  # the shortest lease worth having (two to three minutes): the rasteriser's A/B and sweep at B = 64,
+  # the shortest lease worth having (two to three minutes): the rasteriser's sweep at B = 64,
   # the stage per kernel, the CPU/CUDA bit check of the stage, the kernel tests on cuda:0 and the CPU=CUDA test
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
-  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee "$out/geometry_512.txt" | tail -30
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 180 python benchmarks/probe_raster.py --views 64 --depth scene --best-out "$out/best_raster.txt" > "$out/probe.txt" 2>&1; head -60 "$out/probe.txt"
+  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee "$out/geometry_512.txt" | tail -30
   # the stage again with the probe's fastest rasteriser configuration (same log), so one lease gives
   # the stage's figure under the schedule the sweep picked, before any default changes
   if [ -s "$out/best_raster.txt" ]; then
-    timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch \
+    timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 16 64 256 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
       --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_512.txt" | tail -18
   fi
-  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 2>&1 | tee "$out/probe_stage.txt" | tail -10
+  PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 60 python benchmarks/probe_stage.py --views 64 --depth scene 2>&1 | tee "$out/probe_stage.txt" | tail -10
   # an A/B of the whole stage on the same card: another anymatch_warp package, if carried as
   # .device/alt/anymatch_warp (stage_device.sh with ALT_COMMIT=<commit>)
   # (.device/alt2 … likewise: more variants, same log)
@@ -55,10 +55,10 @@ if [ "$what" = raster ]; then
   for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
     echo "# $alt" >> "$out/geometry_alt.txt"
-    PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
-    # and with the sweep's pick, when it is a warp schedule (whose options every variant has)
-    if grep -q "schedule=warp" "$out/best_raster.txt" 2>/dev/null; then
-      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch \
+    PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
+    # and with the sweep's pick (the variant must take the same rasterize_grid options)
+    if [ -s "$out/best_raster.txt" ]; then
+      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
         --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
     fi
   done
@@ -66,20 +66,20 @@ if [ "$what" = raster ]; then
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
 if [ "$what" = short ] || [ "$what" = short-stage ]; then
-  # for a lease of a few minutes: the stage at B = 64 first (this package's defaults, its warp
-  # schedule with direct_pixels 0 and 1, then each .device/alt* variant likewise), then the
+  # for a lease of a few minutes: the stage at B = 64 first (this package's defaults and
+  # direct_pixels 0 and 2, then each .device/alt* variant likewise), then the
   # probe, the floors, the CPU/CUDA check; every log comes back even when the call runs out of time
   g="python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch"
   geo="$out/geometry_short.txt"; : > "$geo"
   for depth in noisy scene; do  # (bench_geometry.py --depth: two thirds of the cells culled, or nearly none)
-    for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
+    for options in "" "direct_pixels=0" "direct_pixels=2"; do
       echo "# this package, depth $depth, ${options:-defaults}" >> "$geo"
       timeout 60 $g --depth $depth ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
     done
   done
   for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
-    for options in "" "schedule=warp direct_pixels=0" "schedule=warp direct_pixels=1"; do
+    for options in "" "direct_pixels=0" "direct_pixels=2"; do
       echo "# $alt ${options:-defaults}" >> "$geo"
       PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
     done

@@ -1,7 +1,7 @@
 """Registers and stack frame per thread of every kernel, compiled for a GPU architecture with
 NVRTC, which needs no GPU: occupancy can be read on a machine without one. The rasteriser's
-first two passes also with register caps of 64 and 80 (4 and 3 blocks of 256 per SM) (``rasterize_grid(max_registers=...)``),
-whose spills show as stack.
+drawing kernel also with register caps of 48, 64 and 80 (5, 4 and 3 blocks of 256 per SM)
+(``rasterize_grid(max_registers=...)``), whose spills show as stack.
 
     python benchmarks/kernel_registers.py            # sm_90 (H100/H200)
     python benchmarks/kernel_registers.py --arch 80
@@ -104,7 +104,7 @@ def main() -> None:
     print(f"sm_{args.arch}, warp {wp.__version__}; occupancy for blocks of 256 threads")
     sass_header = f" {'SASS':>6} {'int':>5} {'float':>5} {'LDG':>4} {'STG':>4}" if args.cuobjdump else ""
     print(f"{'kernel':<40} {'regs':>5} {'stack B':>8} {'occupancy':>10}{sass_header}")
-    capped = [raster._capped_kernel(which, regs).module for regs in (64, 80) for which in ("triangles", "count", "count_and_draw", "box")]
+    capped = [raster._capped_kernel(regs).module for regs in (48, 64, 80)]
     with tempfile.TemporaryDirectory() as tmp:
         for module in (geometry, raster, normals, events, *capped):
             for path in wp.compile_aot_module(module, arch=args.arch, module_dir=tmp, use_ptx=False):

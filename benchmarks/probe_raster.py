@@ -1,15 +1,12 @@
 """Where rasterize_grid's time goes at 512² (a CUDA diagnostic, not a benchmark table): each CUDA
-activity of one call (fills, the counting launch that also draws the smallest triangles, the
-scan, the balanced launch, the large-triangle launch) from Warp's activity timing; the whole
-call against its schedule (the direct-draw and large-triangle thresholds, pixels per chunk,
-threads); and floors of the same launch shape: a kernel that
-only reads each cell's corners, a device-wide fill of the keys, and one 64-bit atomic min per
-key, as PTX atom (Warp's atomic_min) and as red (no value returned).
+activity of one call (the key fill, the drawing launch, the overflow and large-triangle
+launches) from Warp's activity timing; the whole call against its schedule (the box pixels each
+lane tests itself, the large-triangle threshold, the register cap), each checked for keys
+identical to the defaults'; and floors of the same launch shape: a kernel that only reads each
+cell's corners, a device-wide fill of the keys, and one 64-bit atomic min per key, as PTX atom
+(Warp's atomic_min) and as red (no value returned).
 
-    PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64]
-
-Both schedules (``balanced``, the default, and ``warp``) are timed on the same inputs and checked
-for identical keys, an A/B on one card.
+    PYTHONPATH=.:benchmarks python benchmarks/probe_raster.py [--views 64] [--depth scene]
 """
 
 from __future__ import annotations
@@ -76,18 +73,14 @@ def main() -> None:
         stage.run()
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
-        reference = raster.rasterize_grid(stage.screen, stage.cells, schedule="balanced", **call).numpy()
-        listed = int(ws.cell_ends.numpy()[-1])
-        raster.rasterize_grid(stage.screen, stage.cells, schedule="warp", **call)
-        print(f"B={b}: box pixels listed {listed:,}, queued large triangles {int(ws.large_count.numpy()[0]):,} "
-              f"(capacity {ws.large.shape[0]:,}); warp schedule's keys identical {np.array_equal(stage.keys.numpy(), reference)}")
-        for schedule in raster.SCHEDULES:
-            for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
-                with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
-                    raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, **call)
-            print(f"  schedule {schedule}:")
-            for r in timer.timing_results if not d.is_cpu else []:
-                print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
+        reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
+        print(f"B={b}: {(stage.cells.numpy() != 0).mean():.0%} of cells drawn, queued large triangles {int(ws.large_count.numpy()[0]):,} "
+              f"(capacity {ws.large.shape[0]:,})")
+        for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
+            with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
+                raster.rasterize_grid(stage.screen, stage.cells, **call)
+        for r in timer.timing_results if not d.is_cpu else []:
+            print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
         floor = wp.zeros(tuple(stage.cells.shape), dtype=wp.float32, device=d)
         rows = [
             ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
@@ -95,27 +88,25 @@ def main() -> None:
             ("floor: an atomic min per key (atom)", lambda: wp.launch(atomic_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("floor: an atomic min per key (red)", lambda: wp.launch(reduce_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
-        ]  # the warp schedule's CUDA defaults are the sweep's first row
+        ]
         timed = {}
         for name, fn in rows:
             timed[name] = time_it(fn, args.device, 3, 20)
             print(f"  {name:<44} {timed[name]:8.3f} ms")
-        swept = []  # (ms, schedule) of every configuration whose keys were identical
-        print(f"  {'schedule':>9} {'direct_pixels':>13} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
-        caps = (None,) if d.is_cpu else (None, 0, 64, 96)
+        swept = []  # (ms, options) of every configuration whose keys were identical
+        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
+        caps = (None,) if d.is_cpu else (None, 0, 48, 56, 72, 80)  # None: the default cap
         # the rows that compile nothing new first (a lease may end before the last)
-        configs = [("warp", direct, 256, None) for direct in (0, 1, 2, 4)] + [("warp", 0, large, None) for large in (64, 128, 512, 1024, 4096)]
-        configs += [("warp", direct, 256, regs) for regs in caps[1:] for direct in (0, 1, 2)]
-        if not d.is_cpu:
-            configs += [("balanced", 0, 256, regs) for regs in (0, 80)]
-        for schedule, direct, large, regs in configs:
-            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, schedule=schedule, direct_pixels=direct, large_pixels=large,  # noqa: E731
+        configs = [(direct, 256, None) for direct in (0, 1, 2, 4)] + [(1, large, None) for large in (64, 128, 512, 1024)]
+        configs += [(direct, 256, regs) for regs in caps[1:] for direct in (0, 1, 2)]
+        for direct, large, regs in configs:
+            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
                                                max_registers=regs, **call)
             ms = time_it(fn, args.device, 2, 10)
             same = np.array_equal(stage.keys.numpy(), reference)
-            print(f"  {schedule:>9} {direct:>13} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+            print(f"  {direct:>13} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
             if same:
-                swept.append((ms, dict(schedule=schedule, direct_pixels=direct, large_pixels=large, max_registers=regs)))
+                swept.append((ms, dict(direct_pixels=direct, large_pixels=large, max_registers=regs)))
         if swept:
             ms, best = min(swept, key=lambda r: r[0])
             print(f"  fastest with identical keys: {format_raster_options(best)}: {ms:.3f} ms (defaults {timed['rasterize_grid, defaults']:.3f} ms)")

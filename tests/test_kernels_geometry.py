@@ -169,10 +169,24 @@ def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     assert (ref_hits > 0).mean() > 0.3
 
 
-def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, rng):
+def _largest_pixel_pass_box(screen: np.ndarray, size1: tuple[int, int]) -> int:
+    """The most box pixels of a triangle 0 (corners (i, j), (i, j+1), (i+1, j)) that the pixel pass
+    draws (corners spanning < SMALL_EXTENT_PX), from the snapped corners as the kernels box them."""
+    snapped = np.round(screen[..., :2].astype(np.float64) * raster.SUBPIXEL_SCALE).astype(np.int64)
+    corners = np.stack([snapped[:, :-1, :-1], snapped[:, :-1, 1:], snapped[:, 1:, :-1]])
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    first = np.maximum(0, (lo + raster.SUBPIXEL_ROUND_UP) >> raster.SUBPIXEL_BITS)
+    last = np.minimum(np.array(size1[::-1]) - 1, hi >> raster.SUBPIXEL_BITS)
+    pixels = np.prod(np.maximum(last - first + 1, 0), axis=-1)
+    small = ((hi - lo) < raster.SMALL_EXTENT_PX * raster.SUBPIXEL_SCALE).all(axis=-1)
+    return int(pixels[small].max())
+
+
+def test_pixel_pass_at_its_int32_limit_matches_brute_force_reference(device, rng):
     """Triangles magnified ~60× (corners up to just under SMALL_EXTENT_PX apart, boxes up to
-    64×64 pixels) go to the balanced pass, whose int32 edge values are then near their bound,
-    or, spanning more, to the queue; both cover exactly the reference's pixels."""
+    64×64 pixels) go to the pixel pass, whose int32 edge values are then near their bound, or,
+    spanning more, to the queue; both cover exactly the reference's pixels, pooled by the warp
+    or tested by each lane itself."""
     h, w, size1 = 4, 5, (190, 230)
     depth = smooth_depth(rng, 2, h, w, 1.0, 1.2)
     K0 = random_intrinsics(rng, 2, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
@@ -180,30 +194,20 @@ def test_balanced_pass_at_its_int32_limit_matches_brute_force_reference(device, 
     T = random_poses(rng, 2, angle=0.3, trans=0.02)
     screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
-    hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    ws = raster.make_raster_workspace(screen.shape, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=0, large_pixels=1 << 16, workspace=ws,
-                                 device=device, out_hits=hits).numpy()
-    items = ws.cell_items.numpy()
-    assert (items & 3).any() and int(ws.large_count.numpy()[0]) > 0  # both passes drew
-    assert (items >> 4).max() > 1000  # a triangle-0 box of over 1,000 pixels in the balanced pass
+    assert _largest_pixel_pass_box(screen.numpy(), size1) > 1000  # a box of over 1,000 pixels in the pixel pass
     winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
-    np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
-    np.testing.assert_array_equal(hits.numpy(), ref_hits)
     assert (ref_hits > 0).mean() > 0.3
-    # the same triangles drawn by the counting pass, as far as the int32 bound lets it
-    direct_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    direct = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=1 << 16, large_pixels=1 << 16, workspace=ws,
-                                   device=device, out_hits=direct_hits).numpy()
-    assert not (ws.cell_items.numpy() & 3).any()  # nothing was left to the balanced pass
-    np.testing.assert_array_equal(direct, keys)
-    np.testing.assert_array_equal(direct_hits.numpy(), ref_hits)
-    # and by the one-pass schedule's pooled warp (boxes up to 64 px wide)
-    warp_hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    pooled = raster.rasterize_grid(screen, cells, size1=size1, schedule="warp", direct_pixels=0, large_pixels=1 << 16, workspace=ws,
-                                   device=device, out_hits=warp_hits).numpy()
-    np.testing.assert_array_equal(pooled, keys)
-    np.testing.assert_array_equal(warp_hits.numpy(), ref_hits)
+    ws = raster.make_raster_workspace(screen.shape, device=device)
+    runs = []
+    for direct in (0, 1 << 16):  # all pooled; each lane its own
+        hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
+        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 16, workspace=ws,
+                                     device=device, out_hits=hits).numpy()
+        assert int(ws.large_count.numpy()[0]) > 0  # the queue drew too
+        np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
+        np.testing.assert_array_equal(hits.numpy(), ref_hits)
+        runs.append(keys)
+    np.testing.assert_array_equal(runs[1], runs[0])
 
 
 def test_resolve_matches_reference(device, rng):
@@ -235,8 +239,6 @@ def test_launch_functions_reject_bad_shapes(device):
         raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 4, 4), np.uint8), size1=(4, 4), device=device)
     with pytest.raises(InvalidValueError, match="near"):
         raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
-    with pytest.raises(InvalidValueError, match="schedule"):
-        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), schedule="fast", device=device)
     with pytest.raises(ShapeError, match="out"):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
 
@@ -293,55 +295,32 @@ def _scene_of_uneven_triangles(rng, device):
     return screen, geometry.cull_depth_edges(depth, rtol=0.5, device=device), size1
 
 
-@pytest.mark.parametrize("chunk, threads", [(1, 1), (3, 5), (16, 64), (7, 1 << 12)])
-def test_balanced_pass_schedule_does_not_change_the_result(device, rng, chunk, threads):
-    """Chunks that start and end inside a triangle, inside a cell or past the list's end, and
-    threads striding over several chunks (or idle), give the keys and hits of one thread walking
-    the whole list, on a scene with 1 to ~100-pixel triangles and no queue."""
-    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
-    ws = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
-    runs = []
-    for schedule in ((1 << 40, 1), (chunk, threads)):
-        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=0, large_pixels=1 << 20, workspace=ws,
-                                     pixel_chunk=schedule[0], pixel_threads=schedule[1], device=device, out_hits=hits)
-        runs.append((keys.numpy(), hits.numpy()))
-    np.testing.assert_array_equal(runs[1][0], runs[0][0])
-    np.testing.assert_array_equal(runs[1][1], runs[0][1])
-    per_cell = ws.cell_pixels.numpy()
-    assert per_cell.max() > 20 and (per_cell == 0).mean() > 0.05  # uneven cells, some empty
-    assert int(ws.cell_ends.numpy()[-1]) > 10 * chunk
-    winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
-    np.testing.assert_array_equal(runs[1][1], ref_hits)
-
-
-@pytest.mark.parametrize("direct_pixels, max_registers", [(1, None), (4, None), (1 << 20, None), (4, 64)])
-def test_triangles_drawn_by_the_counting_pass_give_identical_results(device, rng, direct_pixels, max_registers):
-    """Small triangles drawn at once by the counting thread (up to ``direct_pixels`` box pixels,
-    and all of them below the int32 bound with 2^20) give the keys and hits of the balanced pass
-    drawing every triangle, and the fill rule's hit counts of the brute-force reference; so do
-    the register-capped kernels (modules of their own, compiled with the same options)."""
+@pytest.mark.parametrize("direct_pixels, max_registers", [(0, None), (0, 64), (1, None), (2, None), (4, 64), (1 << 10, None)])
+def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_pixels, max_registers):
+    """Each lane drawing its first ``direct_pixels`` box pixels, then the warp's lanes pooling
+    the rest (all, some or none of them), with or without a register cap (a module of its own,
+    compiled with the same options), gives the keys and hits of all pooled without a cap and the
+    fill rule's hit counts of the brute-force reference, on a scene of 1 to ~100-pixel triangles,
+    some of them queued. On the CPU a warp is one lane, which draws its own pixels whatever the
+    setting."""
     screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(screen.shape, device=device)
-    runs, listed = [], []
-    for direct in (0, direct_pixels):
+    runs = []
+    for direct, regs in ((0, 0), (direct_pixels, max_registers)):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=direct, large_pixels=1 << 20, workspace=ws,
-                                     max_registers=max_registers if direct else 0, device=device, out_hits=hits)
-        runs.append((keys.numpy(), hits.numpy()))
-        listed.append(int(ws.cell_ends.numpy()[-1]))  # box pixels left to the balanced pass
+        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=32, max_registers=regs, workspace=ws,
+                                     device=device, out_hits=hits)
+        runs.append((keys.numpy(), hits.numpy(), int(ws.large_count.numpy()[0])))
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
     np.testing.assert_array_equal(runs[1][1], runs[0][1])
-    assert listed[1] < listed[0]
-    if direct_pixels == 1 << 20:
-        assert listed[1] == 0
+    assert runs[1][2] == runs[0][2] > 0
     _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
 def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, monkeypatch):
     """``load_kernels`` must load every module the defaults launch before a thread pool starts;
-    on CUDA the default register cap puts the first two passes in modules of their own."""
+    on CUDA the default register cap puts the drawing kernel in a module of its own."""
     from anymatch_warp.kernels import load_kernels
 
     load_kernels(device)
@@ -356,43 +335,21 @@ def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, mo
 
 
 def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels(device, rng):
-    """A triangle too large for the pixel passes is queued even when the counting thread could
-    draw it (direct_pixels > large_pixels), so when the queue overflows, the overflow launch,
+    """A triangle too large for the pixel pass is queued even when its lane could draw it
+    (direct_pixels > large_pixels), so when the queue overflows, the overflow launch,
     which draws every such triangle, draws none a second time: the hits stay the fill rule's."""
     screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(screen.shape, large_capacity=1, device=device)
     hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-    raster.rasterize_grid(screen, cells, size1=size1, schedule="balanced", direct_pixels=1 << 20, large_pixels=4, workspace=ws,
+    raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=1 << 20, large_pixels=4, workspace=ws,
                           device=device, out_hits=hits)
     assert int(ws.large_count.numpy()[0]) > 1  # the queue overflowed
     _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
 
 
-@pytest.mark.parametrize("max_registers, direct_pixels", [(None, 0), (0, 0), (64, 0), (None, 2), (None, 1 << 10)])
-def test_warp_schedule_matches_the_balanced_schedule(device, rng, max_registers, direct_pixels):
-    """The one-pass schedule (each lane draws its first ``direct_pixels`` box pixels, then the
-    warp's lanes pool the rest: all, some or none of them), with or without a register cap, gives
-    the keys and hits of the balanced pass and of the brute-force reference, on a scene of 1 to
-    ~100-pixel triangles, some of them queued."""
-    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
-    ws = raster.make_raster_workspace(screen.shape, device=device)
-    runs = []
-    for schedule, regs, direct in (("balanced", 0, None), ("warp", max_registers, direct_pixels)):
-        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, schedule=schedule, direct_pixels=direct, large_pixels=32,
-                                     max_registers=regs, workspace=ws, device=device, out_hits=hits)
-        runs.append((keys.numpy(), hits.numpy(), int(ws.large_count.numpy()[0])))
-    np.testing.assert_array_equal(runs[1][0], runs[0][0])
-    np.testing.assert_array_equal(runs[1][1], runs[0][1])
-    assert runs[1][2] == runs[0][2] > 0
-    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
-    np.testing.assert_array_equal(runs[1][1], ref_hits)
-
-
-@pytest.mark.parametrize("schedule", raster.SCHEDULES)
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
-def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size, schedule):
+def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
     """Queued triangles (drawn by many threads) and overflow (drawn by the overflow launch) give the
     same keys and hit counts as the one-thread-per-triangle pass, on a scene whose camera moves
     close to the surface so that some triangles cover many pixels. At 160², 2× magnified, more
@@ -406,10 +363,10 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     cells = geometry.cull_depth_edges(depth, device=device)
     plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
     no_queue = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
-    plain = raster.rasterize_grid(screen, cells, size1=(h, w), schedule=schedule, workspace=no_queue, device=device, out_hits=plain_hits)
+    plain = raster.rasterize_grid(screen, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
     ws = raster.make_raster_workspace(screen.shape, large_capacity=capacity, device=device)
     split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    split = raster.rasterize_grid(screen, cells, size1=(h, w), schedule=schedule, direct_pixels=0, large_pixels=large_pixels, workspace=ws,
+    split = raster.rasterize_grid(screen, cells, size1=(h, w), direct_pixels=0, large_pixels=large_pixels, workspace=ws,
                                   device=device, out_hits=split_hits)
     np.testing.assert_array_equal(split.numpy(), plain.numpy())
     np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())

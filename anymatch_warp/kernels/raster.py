@@ -19,16 +19,15 @@ floats order like their bits, and the triangle id breaks ties, so the result is 
 whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
 in its own thread lets the lanes of a warp walk boxes of different sizes, so the warp runs their
-paths one after another. The default schedule (``"balanced"``) has one thread per cell count its
-triangles' box pixels, lays them out as one list by a prefix sum, and tests that list in a second
-launch, in equal chunks per thread, which sets each triangle up again. The other (``"warp"``, not
-yet timed on a GPU) has one thread per triangle, sets each triangle up once, and lets the 32
-lanes of a warp pool their triangles' box pixels (after each has tested its first
-``direct_pixels`` itself): each round, every lane tests one pixel of the pool, reading its
-triangle's set-up from the lane that made it (register shuffles), so a warp runs
-⌈pooled pixels / 32⌉ rounds rather than its largest box. Both draw in int32,
-for triangles whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a
-launch that gives each one many threads, and those threads test only the rows' spans.
+paths one after another. So one thread per triangle sets its triangle up once, and the 32 lanes
+of a warp pool their triangles' box pixels (after each has tested its first ``direct_pixels``
+itself): each round, every lane tests one pixel of the pool, reading its triangle's set-up from
+the lane that made it (register shuffles), so a warp runs ⌈pooled pixels / 32⌉ rounds rather
+than its largest box. It draws in int32, for triangles whose corners span less than
+``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
+and those threads test only the rows' spans. (A schedule that counted every cell's box pixels,
+laid them out by a prefix sum and tested them in equal chunks per thread in a second launch was
+slower on an H200, 2026-12-15: docs/PERFORMANCE.md.)
 
 The kernels take flat arrays (a (B, H, W) grid as B·H·W elements, with H and W as arguments):
 Warp indexes a 3-D array with a negative-index wrap and a 64-bit stride product per dimension,
@@ -560,49 +559,7 @@ def box_pixel(x0: int, y0: int, width: int, local: int) -> wp.vec2i:
     return wp.vec2i(x0 + local - row * width, y0 + row)
 
 
-@wp.func
-def first_end_above(ends: wp.array(dtype=wp.int64), lo: int, hi: int, item: wp.int64) -> int:
-    """The first index c in [lo, hi) with ends[c] > item, by bisection (hi if none; ends is
-    non-decreasing)."""
-    a = lo
-    b = hi
-    while a < b:
-        mid = (a + b) >> 1
-        if ends[mid] > item:
-            b = mid
-        else:
-            a = mid + 1
-    return a
-
-
-@wp.func
-def next_end_above(ends: wp.array(dtype=wp.int64), lo: int, item: wp.int64) -> int:
-    """``first_end_above`` from lo to the end, galloping first: the next drawn cell is usually lo
-    itself or close by, so this costs O(log distance), not O(log len(ends))."""
-    n = ends.shape[0]
-    a = lo
-    b = lo
-    step = int(1)
-    while b < n and ends[b] <= item:
-        a = b + 1
-        b = lo + step
-        step = step * 2
-    return first_end_above(ends, a, wp.min(b, n), item)
-
-
-@wp.func
-def draw_box_pixels(
-    t: TriangleSetup, view_first: int, width1: int, count_hits: int, out_keys: wp.array(dtype=wp.uint64), out_hits: wp.array(dtype=wp.int32)
-):
-    """Test every pixel of a small triangle's box (one that ``fits_pixel_pass``) in int32."""
-    p = pixel_setup(t)
-    for py in range(t.y0, t.y1 + 1):
-        for px in range(t.x0, t.x1 + 1):
-            if covers_pixel(p, px, py):
-                offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
-
-
-# Warp-level cooperation for the one-pass schedule. On CUDA a warp is 32 lanes; Warp's CPU backend
+# Warp-level cooperation for the drawing kernel. On CUDA a warp is 32 lanes; Warp's CPU backend
 # runs one thread at a time, so there a "warp" is one lane and each function below is the identity:
 # the same kernel source draws a lane's own pixels on the CPU and the warp's pooled pixels on CUDA.
 # The kernels that call these launch a multiple of 32 threads, so every lane reaches every call.
@@ -776,167 +733,6 @@ def _kernel_options(module: Any, max_registers: int | None) -> dict:
 def _name_variant(fn: Any, name: str, max_registers: int | None) -> None:
     """Give a factory-made kernel function its own name (Warp keys kernels by qualified name)."""
     fn.__name__ = fn.__qualname__ = name if max_registers is None else f"{name}_max{max_registers}regs"
-
-
-def _count_cell_pixels(draw: bool, module: Any = None, max_registers: int | None = None) -> wp.Kernel:
-    """Pass 1's kernel, drawing the smallest triangles (``draw``) or only counting: two kernels
-    rather than one flag, so the counting one keeps its few registers."""
-
-    def count_cell_pixels_kernel(
-        screen: wp.array(dtype=wp.vec3),
-        cell_keep: wp.array(dtype=wp.uint8),
-        cells: GridIndex,
-        height1: int,
-        width1: int,
-        near: float,
-        count_hits: int,
-        direct_pixels: int,
-        large_pixels: int,
-        out_cell_pixels: wp.array(dtype=wp.int64),
-        out_cell_items: wp.array(dtype=wp.int32),
-        out_large: wp.array(dtype=wp.vec4i),
-        out_large_count: wp.array(dtype=wp.int32),
-        out_keys: wp.array(dtype=wp.uint64),
-        out_hits: wp.array(dtype=wp.int32),
-    ):
-        # Pass 1, one thread per cell. A triangle with at most ``direct_pixels`` box pixels is drawn
-        # here, with the set-up this pass makes anyway (the CPU's default, which saves the second
-        # set-up; on an H100 it was slower: the lanes' boxes differ and the kernel needs ~100
-        # registers). The others: how many box pixels they give the balanced pass (bit k of ``out_cell_items``:
-        # triangle k is among them; bits 4 and up: triangle 0's pixels). A triangle whose box
-        # exceeds ``large_pixels``, or whose corners span ``SMALL_EXTENT_PX`` or more, goes to the
-        # large-triangle queue instead (``rasterize_overflow_kernel`` says what a full queue does).
-        cell = wp.tid()
-        vij = unravel_grid_index(cells, cell)
-        view = vij[0]
-        i = vij[1]
-        j = vij[2]
-        height = cells.rows + 1
-        width = cells.cols + 1
-        n = wp.int64(0)
-        items = int(0)
-        if cell_keep[cell] != wp.uint8(0):
-            corner = flat_grid_index(view, i, j, height, width)
-            p00 = screen[corner]
-            p01 = screen[corner + 1]
-            p10 = screen[corner + width]
-            p11 = screen[corner + width + 1]
-            for k in range(2):
-                # grid_triangle_rows/cols's order, from the four corners read once: k = 0: p00, p01, p10;
-                # k = 1: p01, p11, p10
-                a = p00
-                b = p01
-                if k == 1:
-                    a = p01
-                    b = p11
-                t = setup_grid_triangle(a, b, p10, cell_keep, near, height, width, height1, width1, view, i, j, k)
-                if t.valid != 0:
-                    if not is_pixel_pass_triangle(t, large_pixels):
-                        queue_large_triangle(out_large, out_large_count, view, i, j, k)
-                    else:
-                        pixels = box_pixels(t)
-                        draw_now = False
-                        if wp.static(draw):  # the counting kernel has no drawing code at all
-                            draw_now = pixels <= wp.int64(direct_pixels)
-                        if draw_now:
-                            draw_box_pixels(t, view * height1 * width1, width1, count_hits, out_keys, out_hits)
-                        else:
-                            if k == 0:
-                                items = items | (int(pixels) << 4)
-                            n += pixels
-                            items = items | (1 << k)
-        out_cell_pixels[cell] = n
-        out_cell_items[cell] = items
-
-    _name_variant(count_cell_pixels_kernel, "count_and_draw_cell_pixels_kernel" if draw else "count_cell_pixels_kernel", max_registers)
-    return wp.kernel(count_cell_pixels_kernel, module=module, **_kernel_options(module, max_registers))
-
-
-count_cell_pixels_kernel = _count_cell_pixels(draw=False)
-count_and_draw_cell_pixels_kernel = _count_cell_pixels(draw=True)
-
-
-def _rasterize_box_pixels(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
-    """Pass 2's kernel (a factory, as ``_count_cell_pixels``, for register-capped variants)."""
-
-    def rasterize_box_pixels_kernel(
-        screen: wp.array(dtype=wp.vec3),
-        cell_keep: wp.array(dtype=wp.uint8),
-        cells: GridIndex,
-        height1: int,
-        width1: int,
-        near: float,
-        count_hits: int,
-        chunk: wp.int64,
-        n_threads: int,
-        cell_items: wp.array(dtype=wp.int32),
-        cell_ends: wp.array(dtype=wp.int64),
-        out_keys: wp.array(dtype=wp.uint64),
-        out_hits: wp.array(dtype=wp.int32),
-    ):
-        # Pass 2, balanced: the box pixels of all cells form one list (cell_ends is the inclusive
-        # prefix sum of pass 1's counts); each thread tests ``chunk`` consecutive pixels of it, found
-        # by one binary search. The loop is flat, one pixel per iteration, so the lanes of a warp stay
-        # in step: they all test a pixel each iteration, and only those whose triangle ran out set up
-        # the next one (a loop nest of cells, triangles and rows would let the lanes drift apart and
-        # the warp run their paths one after another).
-        tid = wp.tid()
-        n_cells = cell_ends.shape[0]
-        total = cell_ends[n_cells - 1]
-        height = cells.rows + 1
-        width = cells.cols + 1
-        p = PixelSetup()
-        view_first = int(0)
-        px = int(0)
-        py = int(0)
-        q = wp.int64(tid)
-        while q * chunk < total:
-            item = q * chunk
-            last = wp.min(item + chunk, total)
-            c = first_end_above(cell_ends, 0, n_cells, item)
-            triangle_end = item  # no triangle yet: set one up at the first pixel
-            while item < last:
-                if item >= triangle_end:  # the triangle holding this pixel: its cell, then k
-                    if item >= cell_ends[c]:
-                        c = next_end_above(cell_ends, c + 1, item)
-                    begin = wp.int64(0)
-                    if c > 0:
-                        begin = cell_ends[c - 1]
-                    vij = unravel_grid_index(cells, c)
-                    view = vij[0]
-                    i = vij[1]
-                    j = vij[2]
-                    view_first = view * height1 * width1
-                    items = cell_items[c]
-                    offset = item - begin
-                    first = wp.int64(items >> 4)  # triangle 0's pixels (0 unless bit 0)
-                    k = int(0)
-                    if offset >= first:  # the pixel is triangle 1's
-                        k = 1
-                        offset -= first
-                    t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, view, i, j, k)
-                    pixels = box_pixels(t)
-                    p = pixel_setup(t)
-                    # a listed box spans < SMALL_EXTENT_PX each way, so its pixel offset fits int32
-                    # (an int64 division is a long software routine on the GPU)
-                    pixel = box_pixel(t.x0, t.y0, t.x1 - t.x0 + 1, int(offset))
-                    px = pixel[0]
-                    py = pixel[1]
-                    triangle_end = item + pixels - offset
-                if covers_pixel(p, px, py):
-                    offer_depth(p.origin, p.inv_depth, p.tri, view_first, width1, px, py, count_hits, out_keys, out_hits)
-                item += wp.int64(1)
-                px += 1
-                if px > p.x1:
-                    px = p.x0
-                    py += 1
-            q += wp.int64(n_threads)
-
-    _name_variant(rasterize_box_pixels_kernel, "rasterize_box_pixels_kernel", max_registers)
-    return wp.kernel(rasterize_box_pixels_kernel, module=module, **_kernel_options(module, max_registers))
-
-
-rasterize_box_pixels_kernel = _rasterize_box_pixels()
 
 
 def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
@@ -1218,41 +1014,21 @@ class RasterWorkspace:
     loop makes one with ``make_raster_workspace`` and passes it each time (no allocation).
 
     cells: (B, H−1, W−1), the cell grid it is for. large: (capacity,) wp.vec4i (view, i, j, k) of
-    the queued large triangles; large_count: (1,) int32. The balanced schedule's own, allocated
-    by its first call unless the workspace was made for it: cell_pixels, cell_ends:
-    (B·(H−1)·(W−1),) int64, each cell's box pixels for the balanced pass and their inclusive
-    prefix sum; cell_items: (B, H−1, W−1) int32, bit k: triangle k is in it, bits 4 and up:
-    triangle 0's box pixels.
+    the queued large triangles; large_count: (1,) int32.
     """
 
     cells: tuple[int, int, int]
     large: wp.array
     large_count: wp.array
-    cell_pixels: wp.array | None = None
-    cell_ends: wp.array | None = None
-    cell_items: wp.array | None = None
-
-
-def _allocate_balanced_buffers(ws: RasterWorkspace) -> None:
-    """The balanced schedule's buffers of ``ws``, if it has none yet (20 bytes a cell)."""
-    if ws.cell_items is None:
-        n_cells = int(np.prod(ws.cells))
-        ws.cell_pixels = wp.empty(n_cells, dtype=wp.int64, device=ws.large.device)
-        ws.cell_ends = wp.empty(n_cells, dtype=wp.int64, device=ws.large.device)
-        ws.cell_items = wp.empty(ws.cells, dtype=wp.int32, device=ws.large.device)
 
 
 _CAN_CAP_REGISTERS = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 
 
 @functools.lru_cache(maxsize=None)
-def _capped_kernel(which: str, max_registers: int) -> wp.Kernel:
-    """A register-capped pass kernel (``which``: "triangles", "count", "count_and_draw" or "box"), made once."""
-    if which == "triangles":
-        return _rasterize_triangles("unique", max_registers)
-    if which == "box":
-        return _rasterize_box_pixels("unique", max_registers)
-    return _count_cell_pixels(which == "count_and_draw", "unique", max_registers)
+def _capped_kernel(max_registers: int) -> wp.Kernel:
+    """``rasterize_triangles_kernel`` with a register cap, in a module of its own, made once."""
+    return _rasterize_triangles("unique", max_registers)
 
 
 def _default_direct_pixels(device: Any, large_pixels: int) -> int:
@@ -1261,77 +1037,51 @@ def _default_direct_pixels(device: Any, large_pixels: int) -> int:
 
 
 def _register_cap(device: Any, max_registers: int | None) -> int | None:
-    """The cap ``rasterize_grid`` compiles its drawing passes with on ``device`` (None: none)."""
+    """The cap ``rasterize_grid`` compiles its drawing kernel with on ``device`` (None: none)."""
     if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
         return None  # the compiler's choice
     return PASS_MAX_REGISTERS if max_registers is None else int(max_registers)
 
 
 def default_pass_kernels(device: Any = None) -> tuple[wp.Kernel, ...]:
-    """The drawing kernels that ``rasterize_grid`` launches first with its defaults on ``device``.
-    A register-capped kernel lives in a module of its own, which loading this module does not
-    load: ``kernels.load_kernels`` loads these too."""
-    device = wp.get_device(device)
-    return _pass_kernels(SCHEDULE, _default_direct_pixels(device, LARGE_PIXELS) > 0, _register_cap(device, None))
+    """The drawing kernels that ``rasterize_grid`` launches with its defaults on ``device`` (before
+    the large-triangle launches). A register-capped kernel lives in a module of its own, which
+    loading this module does not load: ``kernels.load_kernels`` loads these too."""
+    return (_drawing_kernel(_register_cap(wp.get_device(device), None)),)
 
 
-def _pass_kernels(schedule: str, draw: bool, max_registers: int | None) -> tuple[wp.Kernel, ...]:
-    """The drawing kernels of ``schedule`` before the large-triangle launches: (one-pass kernel,)
-    or (pass-1 kernel, pass-2 kernel)."""
-    if schedule == "warp":
-        return (rasterize_triangles_kernel if max_registers is None else _capped_kernel("triangles", int(max_registers)),)
-    if max_registers is None:
-        return (count_and_draw_cell_pixels_kernel if draw else count_cell_pixels_kernel), rasterize_box_pixels_kernel
-    return _capped_kernel("count_and_draw" if draw else "count", int(max_registers)), _capped_kernel("box", int(max_registers))
+def _drawing_kernel(max_registers: int | None) -> wp.Kernel:
+    """``rasterize_triangles_kernel``, or its variant capped at ``max_registers``."""
+    return rasterize_triangles_kernel if max_registers is None else _capped_kernel(int(max_registers))
 
 
 DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
-# The CUDA schedule's defaults: the fastest of probe_raster.py's sweep at B = 64, 512² on an H100
-# (docs/PERFORMANCE.md, 2026-12-15). The counting thread drawing small triangles itself was slower
-# there at every size tried (2 to 8 box pixels); a cap of 80 registers gives the balanced pass 3
-# blocks of 256 threads per SM instead of 2.
+# The CUDA defaults: the fastest of probe_raster.py's sweep at B = 64, 512² on an H200, on the demo
+# scene's depth (docs/PERFORMANCE.md, 2026-12-15). Testing a lane's first box pixel itself saves
+# the pool's shuffles for the many one-pixel boxes; a cap of 64 registers gives 4 blocks of 256
+# threads per SM instead of 3, for 24 B of stack.
 LARGE_PIXELS = 256  # triangles with a larger bounding box go to the large-triangle queue
-DIRECT_PIXELS = 1  # (CUDA) triangles with at most this many box pixels are drawn by the counting pass
-PIXEL_CHUNK = 16  # box pixels a thread of the balanced pass tests at a time (CUDA)
-PIXEL_THREADS = 1 << 20  # threads of the balanced pass, striding over the chunks (CUDA)
-PASS_MAX_REGISTERS = 64  # (CUDA) register cap of the first two passes, where Warp can set one
+DIRECT_PIXELS = 1  # (CUDA) box pixels each lane tests itself before the warp pools the rest
+PASS_MAX_REGISTERS = 64  # (CUDA) register cap of the drawing kernel, where Warp can set one
 OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
-SCHEDULES = ("warp", "balanced")
-# rasterize_grid's default schedule: "balanced", the one timed on a GPU (docs/PERFORMANCE.md);
-# "warp" is tested on the CPU (where a warp is one lane) and compiles for CUDA, but is untimed there
-SCHEDULE = "warp"
-
-
-def _checked_schedule(schedule: str | None) -> str:
-    """``schedule``, or ``SCHEDULE`` for None; an InvalidValueError for an unknown one."""
-    if schedule is None:
-        return SCHEDULE
-    if schedule not in SCHEDULES:
-        raise InvalidValueError("schedule", f"must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
-    return schedule
 
 
 def make_raster_workspace(
-    shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, schedule: str | None = None, device: Any = None
+    shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, device: Any = None
 ) -> RasterWorkspace:
     """A workspace for grids of ``shape`` (B, H, W) (the ``screen`` of ``rasterize_grid``), queueing
-    up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them),
-    with the buffers of ``schedule`` (default ``SCHEDULE``)."""
+    up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them)."""
     if large_capacity < 0:
         raise InvalidValueError("large_capacity", f"must be ≥ 0, got {large_capacity!r}")
     b, h, w = (int(v) for v in shape)
     if b < 1 or h < 2 or w < 2:
         raise ShapeError("shape", "(B, H, W) with B ≥ 1, H, W ≥ 2", shape)
-    schedule = _checked_schedule(schedule)
     device = same_device({}, device)
-    ws = RasterWorkspace(
+    return RasterWorkspace(
         cells=(b, h - 1, w - 1),
         large=wp.empty(int(large_capacity), dtype=wp.vec4i, device=device),
         large_count=wp.zeros(1, dtype=wp.int32, device=device),
     )
-    if schedule == "balanced":
-        _allocate_balanced_buffers(ws)
-    return ws
 
 
 def rasterize_grid(
@@ -1340,12 +1090,9 @@ def rasterize_grid(
     *,
     size1: tuple[int, int],
     near: float = 1e-3,
-    schedule: str | None = None,
     direct_pixels: int | None = None,
     large_pixels: int = LARGE_PIXELS,
     workspace: RasterWorkspace | None = None,
-    pixel_chunk: int | None = None,
-    pixel_threads: int | None = None,
     max_registers: int | None = None,
     device: Any = None,
     out: wp.array | None = None,
@@ -1353,14 +1100,10 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    No host synchronisation, two schedules. ``"balanced"`` (the default): one thread per cell
-    sets up its two triangles, draws those whose box has at most ``direct_pixels`` pixels and
-    counts the box pixels of the others; a prefix sum lays all those pixels out as one list; a
-    balanced launch sets each triangle up again and tests the list in equal chunks per thread.
-    ``"warp"`` (untimed on a GPU so far): one launch, one thread per triangle, sets up each
-    triangle once, and the 32 lanes of a warp test their triangles' box pixels together, one
-    pixel per lane per round, after each lane has tested its first ``direct_pixels`` (on the CPU
-    a warp is one thread, which draws its own). Both test in int32. Triangles whose box exceeds ``large_pixels``
+    No host synchronisation. One launch, one thread per triangle, sets up each triangle once, and
+    the 32 lanes of a warp test their triangles' box pixels together, one pixel per lane per
+    round, after each lane has tested its first ``direct_pixels`` (on the CPU a warp is one
+    thread, which draws its own), in int32. Triangles whose box exceeds ``large_pixels``
     or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near the camera can span
     the whole view) are queued instead for a launch with ``RASTER_LANES`` threads each, which test
     only the rows' spans; if the queue overflows, a last launch draws them all instead (it leaves
@@ -1372,28 +1115,20 @@ def rasterize_grid(
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
         near: triangles with any corner at z < near are rejected.
-        schedule: ``"warp"`` or ``"balanced"`` (default ``SCHEDULE``); ``pixel_chunk`` and
-            ``pixel_threads`` apply to the balanced one only.
-        direct_pixels: balanced schedule: the bounding-box size (pixels) up to which the
-            counting thread draws a triangle itself (0: none, the balanced pass draws them). Warp
-            schedule: how many of its box pixels each lane tests itself before the warp pools the
-            rest (0: all pooled). Default ``DIRECT_PIXELS`` on CUDA, 0, since any drawing by the
-            counting thread there measured slower, and ``large_pixels`` on the CPU, which gains
-            nothing from the balance or the pool (a CPU warp is one lane).
+        direct_pixels: how many of its box pixels each lane tests itself before the warp pools the
+            rest (0: all pooled). Default ``DIRECT_PIXELS`` on CUDA, where most boxes hold one
+            pixel, and ``large_pixels`` on the CPU, which gains nothing from the pool (a CPU warp
+            is one lane).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
-        pixel_chunk, pixel_threads: the balanced pass's schedule, pixels per chunk and threads
-            (default: ``PIXEL_CHUNK`` and ``PIXEL_THREADS`` on CUDA; on the CPU one thread and one
-            chunk).
-        max_registers: a CUDA register cap (``__maxnreg__``) for the drawing passes, whose
-            kernels are then compiled on first use in modules of their own; 0: the compiler's
+        max_registers: a CUDA register cap (``__maxnreg__``) for the drawing kernel, which is
+            then compiled on first use in a module of its own; 0: the compiler's
             choice; None: ``PASS_MAX_REGISTERS`` on CUDA where Warp can set a cap
             (``cuda_max_registers``, Warp 1.17 or later), else the compiler's choice. The CPU
             ignores it.
 
-        The schedule (``schedule``, ``direct_pixels``, ``large_pixels``, ``pixel_chunk``,
-        ``pixel_threads``, ``max_registers``, the workspace's queue capacity) changes the speed
-        only, never the result.
+        The schedule (``direct_pixels``, ``large_pixels``, ``max_registers``, the workspace's
+        queue capacity) changes the speed only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -1411,10 +1146,6 @@ def rasterize_grid(
         direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
-    schedule = _checked_schedule(schedule)
-    for name, value in (("pixel_chunk", pixel_chunk), ("pixel_threads", pixel_threads)):
-        if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
-            raise InvalidValueError(name, f"must be a positive integer, got {value!r}")
     if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
         raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
     sizes: dict[str, int] = {}
@@ -1440,45 +1171,22 @@ def rasterize_grid(
         raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cells))
     ws.large_count.zero_()
     count_hits = int(out_hits is not None)
-    kernels = _pass_kernels(schedule, direct_pixels > 0, _register_cap(device, max_registers))
+    kernel = _drawing_kernel(_register_cap(device, max_registers))
     b, h, w = (int(v) for v in s.shape)
     flat_launch_size("out", tuple(out.shape))  # the kernels index keys in int32
     flat_launch_size("screen", tuple(s.shape))
-    n_cells = flat_launch_size("cell_keep", tuple(m.shape))
     grid = [s.flatten(), m.flatten(), grid_index(h - 1, w - 1)]
     keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
-    if schedule == "warp":
-        # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
-        n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
-        threads = n_triangles if device.is_cpu else -(-n_triangles // 32) * 32
-        wp.launch(
-            kernels[0],
-            dim=threads,
-            inputs=[*grid, b, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
-            outputs=[ws.large, ws.large_count, *keys_and_hits],
-            device=device,
-        )
-    else:
-        _allocate_balanced_buffers(ws)
-        wp.launch(
-            kernels[0],
-            dim=n_cells,
-            inputs=[*grid, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
-            outputs=[ws.cell_pixels, ws.cell_items.flatten(), ws.large, ws.large_count, *keys_and_hits],
-            device=device,
-        )
-        wp.utils.array_scan(ws.cell_pixels, ws.cell_ends, inclusive=True)
-        # the CPU runs one thread through the whole list (one search); CUDA a fixed grid of chunks
-        chunk, threads = (1 << 62, 1) if device.is_cpu else (PIXEL_CHUNK, PIXEL_THREADS)
-        chunk = int(pixel_chunk or chunk)
-        threads = int(pixel_threads or threads)
-        wp.launch(
-            kernels[1],
-            dim=threads,
-            inputs=[*grid, h1, w1, float(near), count_hits, chunk, threads, ws.cell_items.flatten(), ws.cell_ends],
-            outputs=keys_and_hits,
-            device=device,
-        )
+    # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
+    n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
+    threads = n_triangles if device.is_cpu else -(-n_triangles // 32) * 32
+    wp.launch(
+        kernel,
+        dim=threads,
+        inputs=[*grid, b, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+        outputs=[ws.large, ws.large_count, *keys_and_hits],
+        device=device,
+    )
     capacity = ws.large.shape[0]
     overflow_threads = 1 if device.is_cpu else min(m.size, OVERFLOW_THREADS)
     wp.launch(
