@@ -411,7 +411,7 @@ def clip_row_to_edge(
 def edge_slopes(t: TriangleSetup) -> wp.vec3d:
     """dx/dy of the edges a→b, b→c, c→a (``edge_slope``) of a triangle whose rows ``row_columns``
     narrows (a box of ``NARROW_COLUMNS`` columns or more; zeros otherwise): one division per
-    edge and triangle, not per row, and none in the small-triangle passes, which never narrow."""
+    edge and triangle, not per row, and none in the pixel pass, which never narrows."""
     if t.x1 - t.x0 < NARROW_COLUMNS:
         return wp.vec3d()
     return wp.vec3d(
