@@ -47,7 +47,7 @@ import warp as wp
 
 from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels._host import check_shape, flat_launch_size, output, same_device, to_warp
-from anymatch_warp.kernels.grid_index import GridIndex, flat_grid_index, grid_index, unravel_grid_index
+from anymatch_warp.kernels.grid_index import GridIndex, divide_by_invariant, flat_grid_index, grid_index, unravel_grid_index
 
 # fuse_fp off: no FMA contraction, so CPU and CUDA round every operation alike (bit-identical results)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -859,12 +859,13 @@ def rasterize_overflow_kernel(
 
 
 @wp.func
-def decode_triangle(key: wp.uint64, width: int) -> wp.vec3i:
-    """(i, j, k) of the triangle in a key: cell (i, j) of a grid ``width`` vertices wide, triangle k."""
+def decode_triangle(key: wp.uint64, cells: GridIndex) -> wp.vec3i:
+    """(i, j, k) of the triangle in a key: cell (i, j) of the grid's ``cells``, triangle k (the row
+    by ``divide_by_invariant``: a division by a launch-time number is some 20 instructions)."""
     tri = int(key & _TRI_MASK)
     cell = tri >> 1
-    i = cell // (width - 1)
-    return wp.vec3i(i, cell - i * (width - 1), tri & 1)
+    i = divide_by_invariant(cell, cells.col_magic, cells.col_shift)
+    return wp.vec3i(i, cell - i * cells.cols, tri & 1)
 
 
 @wp.kernel
@@ -873,8 +874,7 @@ def resolve_pixels_kernel(
     screen: wp.array(dtype=wp.vec3),
     depth0: wp.array(dtype=float),
     attributes: wp.array(dtype=float),
-    height: int,
-    width: int,
+    cells: GridIndex,
     target: GridIndex,
     attributes_shared: int,
     n_channels: int,
@@ -884,10 +884,12 @@ def resolve_pixels_kernel(
     out_attributes: wp.array(dtype=float),
 ):
     # one thread per pixel of view 1 (``target``: B, H1, W1), on flat arrays: keys and the
-    # outputs B·H1·W1 (·C), screen and depth0 B·H·W, attributes (1 or B)·H·W·C (an index into a
-    # 3-D array costs three wraps and three 64-bit stride products per access; one flat index
-    # serves every array of its grid)
+    # outputs B·H1·W1 (·C), screen and depth0 B·H·W (``cells``: B, H−1, W−1), attributes (1 or
+    # B)·H·W·C (an index into a 3-D array costs three wraps and three 64-bit stride products per
+    # access; one flat index serves every array of its grid)
     pixel = wp.tid()
+    height = cells.rows + 1
+    width = cells.cols + 1
     vyx = unravel_grid_index(target, pixel)
     view = vyx[0]
     y = vyx[1]
@@ -900,7 +902,7 @@ def resolve_pixels_kernel(
         for ch in range(n_channels):
             out_attributes[pixel * n_channels + ch] = 0.0
         return
-    ijk = decode_triangle(key, width)
+    ijk = decode_triangle(key, cells)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
     ra = rows[0]
@@ -946,6 +948,7 @@ def resolve_source_visibility_kernel(
     depth0: wp.array(dtype=float),
     cell_keep: wp.array(dtype=wp.uint8),
     source: GridIndex,
+    cells: GridIndex,
     height1: int,
     width1: int,
     near: float,
@@ -983,7 +986,7 @@ def resolve_source_visibility_kernel(
     key = keys[flat_grid_index(view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5)), height1, width1)]  # nearest pixel, ties up
     if key == _EMPTY:
         return
-    ijk = decode_triangle(key, width)
+    ijk = decode_triangle(key, cells)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
     a = screen[flat_grid_index(view, rows[0], cols[0], height, width)]
@@ -1282,7 +1285,8 @@ def resolve_pixels(
     wp.launch(
         resolve_pixels_kernel,
         dim=b * h1 * w1,
-        inputs=[k.flatten(), s.flatten(), d0.flatten(), None if attr is None else attr.flatten(), sizes["H"], sizes["W"], grid_index(h1, w1), shared, n_channels],
+        inputs=[k.flatten(), s.flatten(), d0.flatten(), None if attr is None else attr.flatten(), grid_index(sizes["H"] - 1, sizes["W"] - 1),
+                grid_index(h1, w1), shared, n_channels],
         outputs=flat,
         device=device,
     )
@@ -1331,7 +1335,8 @@ def resolve_source_visibility(
     wp.launch(
         resolve_source_visibility_kernel,
         dim=int(np.prod(shape)),
-        inputs=[k.flatten(), s.flatten(), d0.flatten(), m.flatten(), grid_index(sizes["H"], sizes["W"]), sizes["H1"], sizes["W1"], float(near), float(rtol)],
+        inputs=[k.flatten(), s.flatten(), d0.flatten(), m.flatten(), grid_index(sizes["H"], sizes["W"]), grid_index(sizes["H"] - 1, sizes["W"] - 1),
+                sizes["H1"], sizes["W1"], float(near), float(rtol)],
         outputs=[corr.flatten(), visible.flatten()],
         device=device,
     )
