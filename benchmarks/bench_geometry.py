@@ -118,6 +118,10 @@ class WarpStage:
             ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),
         ]
 
+    def cells_drawn(self) -> float:
+        """The share of the mesh's cells that survive the depth-edge cull (after ``run``)."""
+        return float((self.cells.numpy() != 0).mean())
+
     def capture(self):
         self.run()  # load modules before capture
         with wp.ScopedCapture(device=self.device) as capture:
@@ -262,7 +266,7 @@ def main():
                     n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
                                                        ws.large))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
-                mem += f"{', ' if mem else ''}{stage.cells.numpy().mean():.0%} of cells drawn"
+                mem += f"{', ' if mem else ''}{stage.cells_drawn():.0%} of cells drawn"
                 rows.append((f"warp{'+graph' if cuda and args.graph else ''}", dev, size, b, ms, b / ms * 1e3, mem, check))
                 if args.per_kernel:
                     stage.run()  # the later steps read what the earlier ones wrote

@@ -74,7 +74,7 @@ def main() -> None:
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
         reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
-        print(f"B={b}: {(stage.cells.numpy() != 0).mean():.0%} of cells drawn, queued large triangles {int(ws.large_count.numpy()[0]):,} "
+        print(f"B={b}: {stage.cells_drawn():.0%} of cells drawn, queued large triangles {int(ws.large_count.numpy()[0]):,} "
               f"(capacity {ws.large.shape[0]:,})")
         for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
             with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:

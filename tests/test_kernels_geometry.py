@@ -318,20 +318,20 @@ def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
-def test_load_kernels_loads_the_pass_kernels_the_defaults_launch(device, rng, monkeypatch):
+def test_load_kernels_loads_the_drawing_kernel_the_defaults_launch(device, rng, monkeypatch):
     """``load_kernels`` must load every module the defaults launch before a thread pool starts;
     on CUDA the default register cap puts the drawing kernel in a module of its own."""
     from anymatch_warp.kernels import load_kernels
 
     load_kernels(device)
-    expected = raster.default_pass_kernels(device)
-    assert all(k.module.execs for k in expected)  # compiled and loaded before any launch
+    expected = raster.default_drawing_kernel(device)
+    assert expected.module.execs  # compiled and loaded before any launch
     screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
     launched = []
     real_launch = wp.launch
     monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
     raster.rasterize_grid(screen, cells, size1=size1, device=device)
-    assert launched[: len(expected)] == list(expected)
+    assert launched[0] is expected
 
 
 def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels(device, rng):

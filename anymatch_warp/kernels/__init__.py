@@ -17,5 +17,4 @@ def load_kernels(device) -> None:
     wp.init()
     for module in (geometry, raster, normals, events):
         wp.load_module(module, device=device)
-    for kernel in raster.default_pass_kernels(device):  # those in modules of their own (a register cap)
-        wp.load_module(kernel.module, device=device)
+    wp.load_module(raster.default_drawing_kernel(device).module, device=device)  # a module of its own under a register cap

@@ -241,8 +241,8 @@ def setup_grid_triangle(
     t.cx = snap(c[0])
     t.cy = snap(c[1])
     # pixel box: ceil / floor of the snapped extremes in pixels, by arithmetic shifts (exact);
-    # first, since about half the triangles of a view have no pixel centre in their box and
-    # need nothing more
+    # first, since about half the triangles of a view (47–61%, raster_work.py) have no pixel
+    # centre in their box and need nothing more
     t.x0 = wp.max(0, (wp.min(wp.min(t.ax, t.bx), t.cx) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
     t.x1 = wp.min(width1 - 1, wp.max(wp.max(t.ax, t.bx), t.cx) >> SUBPIXEL_BITS)
     t.y0 = wp.max(0, (wp.min(wp.min(t.ay, t.by), t.cy) + SUBPIXEL_ROUND_UP) >> SUBPIXEL_BITS)
@@ -1046,11 +1046,11 @@ def _register_cap(device: Any, max_registers: int | None) -> int | None:
     return PASS_MAX_REGISTERS if max_registers is None else int(max_registers)
 
 
-def default_pass_kernels(device: Any = None) -> tuple[wp.Kernel, ...]:
-    """The drawing kernels that ``rasterize_grid`` launches with its defaults on ``device`` (before
-    the large-triangle launches). A register-capped kernel lives in a module of its own, which
-    loading this module does not load: ``kernels.load_kernels`` loads these too."""
-    return (_drawing_kernel(_register_cap(wp.get_device(device), None)),)
+def default_drawing_kernel(device: Any = None) -> wp.Kernel:
+    """The drawing kernel that ``rasterize_grid`` launches first with its defaults on ``device``. A
+    register-capped kernel lives in a module of its own, which loading this module does not load:
+    ``kernels.load_kernels`` loads it too."""
+    return _drawing_kernel(_register_cap(wp.get_device(device), None))
 
 
 def _drawing_kernel(max_registers: int | None) -> wp.Kernel:
