@@ -70,8 +70,8 @@ class WarpStage:
         self.depth_rel, self.image = put(depth_rel, wp.float32), put(image[None], wp.float32)
         self.K, self.T = put(K, wp.mat33), put(T, wp.mat44)
         self.alpha, self.beta = put(alpha, wp.float32), put(beta, wp.float32)
-        self.depth0 = wp.empty((b, s, s), dtype=wp.float32, device=d)
-        self.screen = wp.empty((b, s, s), dtype=wp.vec3, device=d)
+        self.vertices = wp.empty((b, s, s), dtype=wp.vec4, device=d)
+        self.depth0 = wp.empty((b, s, s), dtype=wp.float32, device=d)  # (prepare_unfused's perturbed depth)
         self.cells = wp.empty((b, s - 1, s - 1), dtype=wp.uint8, device=d)
         self.keys = wp.empty((b, s, s), dtype=wp.uint64, device=d)
         self.workspace = raster.make_raster_workspace((b, s, s), device=d)
@@ -88,23 +88,23 @@ class WarpStage:
         d = self.device
         self.prepare()
         self.rasterize()
-        raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)
-        raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)
+        raster.resolve_pixels(self.keys, self.vertices, self.image, device=d, out=self.pixels)
+        raster.resolve_source_visibility(self.keys, self.vertices, self.cells, device=d, out=self.source)
 
     def rasterize(self):
-        raster.rasterize_grid(self.screen, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=self.device, out=self.keys,
+        raster.rasterize_grid(self.vertices, self.cells, size1=self.keys.shape[1:], workspace=self.workspace, device=self.device, out=self.keys,
                               **self.raster_options)
 
     def prepare(self):
         """perturb → project → cull, fused (one launch)."""
         geometry.grid_from_relative_depth(self.depth_rel, self.alpha, self.beta, self.K, self.T, self.K, device=self.device,
-                                          out=(self.depth0, self.screen, self.cells))
+                                          out=(self.vertices, self.cells))
 
     def prepare_unfused(self):
         """The same as three launches (the building blocks), for comparison."""
         d = self.device
         geometry.perturb_depth(self.depth_rel, self.alpha, self.beta, device=d, out=self.depth0)
-        geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.screen)
+        geometry.project_grid_vertices(self.depth0, self.K, self.T, self.K, device=d, out=self.vertices)
         geometry.cull_depth_edges(self.depth0, device=d, out=self.cells)
 
     def steps(self):
@@ -114,8 +114,8 @@ class WarpStage:
             ("grid_from_relative_depth", self.prepare),
             ("  (3 launches, unfused)", self.prepare_unfused),
             ("rasterize_grid", self.rasterize),
-            ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.screen, self.depth0, self.image, device=d, out=self.pixels)),
-            ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.screen, self.depth0, self.cells, device=d, out=self.source)),
+            ("resolve_pixels", lambda: raster.resolve_pixels(self.keys, self.vertices, self.image, device=d, out=self.pixels)),
+            ("resolve_source_visibility", lambda: raster.resolve_source_visibility(self.keys, self.vertices, self.cells, device=d, out=self.source)),
         ]
 
     def cells_drawn(self) -> float:
@@ -263,7 +263,7 @@ def main():
                 mem = ""
                 if cuda:
                     ws = stage.workspace
-                    n_bytes = sum(a.capacity for a in (stage.depth0, stage.screen, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
+                    n_bytes = sum(a.capacity for a in (stage.vertices, stage.cells, stage.keys, stage.pixels.valid, stage.pixels.depth, stage.pixels.corr, stage.pixels.attributes, *stage.source,
                                                        ws.large))
                     mem = f"{n_bytes / b / 2**20:.1f} MiB/view"
                 mem += f"{', ' if mem else ''}{stage.cells_drawn():.0%} of cells drawn"

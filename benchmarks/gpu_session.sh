@@ -9,9 +9,9 @@
 #   stage per kernel, its other launches against floors of their bytes (probe_stage.py), the
 #   CPU/CUDA check of the stage, the kernel tests on cpu and cuda:0)
 #   bash benchmarks/gpu_session.sh short   (a lease of minutes: the stage at B = 64 under this package's
-#   defaults and two other direct_pixels, then under each .device/alt* package, then the probe, the floors,
-#   the CPU/CUDA check and the kernel tests on cuda:0; short-stage and short-rest are its two halves,
-#   for two calls on the same warm machine)
+#   defaults, then under each .device/alt* package, then the probe, the floors, the CPU/CUDA check
+#   and the kernel tests on cuda:0; short-stage and short-rest are its two halves, for two calls on
+#   the same warm machine)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -66,22 +66,18 @@ if [ "$what" = raster ]; then
   timeout 200 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -6
 fi
 if [ "$what" = short ] || [ "$what" = short-stage ]; then
-  # for a lease of a few minutes: the stage at B = 64 first (this package's defaults and
-  # direct_pixels 0 and 2, then each .device/alt* variant likewise), then the
-  # probe, the floors, the CPU/CUDA check; every log comes back even when the call runs out of time
-  g="python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch"
+  # for a lease of a few minutes: the stage at B = 64 under this package's defaults, then under
+  # each .device/alt* variant (with its own benchmarks/, if carried: stage_device.sh ALT_COMMIT=…),
+  # on the demo scene's depth and then the noisy one; every log comes back even when the call
+  # runs out of time
   geo="$out/geometry_short.txt"; : > "$geo"
-  for depth in noisy scene; do  # (bench_geometry.py --depth: two thirds of the cells culled, or nearly none)
-    for options in "" "direct_pixels=0" "direct_pixels=2"; do
-      echo "# this package, depth $depth, ${options:-defaults}" >> "$geo"
-      timeout 60 $g --depth $depth ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
-    done
-  done
-  for alt in .device/alt*; do
-    [ -d $alt/anymatch_warp ] || continue
-    for options in "" "direct_pixels=0" "direct_pixels=2"; do
-      echo "# $alt ${options:-defaults}" >> "$geo"
-      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 $g ${options:+--raster $options} 2>&1 | tee -a "$geo" | tail -6
+  for depth in scene noisy; do  # (bench_geometry.py --depth: nearly every cell drawn, or two thirds culled)
+    for pkg in . .device/alt*; do
+      [ -d $pkg/anymatch_warp ] || continue
+      bench=$pkg/benchmarks/bench_geometry.py; [ -f $bench ] || bench=benchmarks/bench_geometry.py
+      echo "# $pkg, depth $depth" >> "$geo"
+      PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $bench --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
+        --no-torch --depth $depth 2>&1 | tee -a "$geo" | tail -7
     done
   done
 fi

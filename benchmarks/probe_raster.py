@@ -21,11 +21,11 @@ from bench_geometry import DEPTHS, WarpStage, format_raster_options, make_inputs
 
 
 @wp.kernel
-def read_corners_kernel(screen: wp.array3d(dtype=wp.vec3), cell_keep: wp.array3d(dtype=wp.uint8), out: wp.array3d(dtype=wp.float32)):
+def read_corners_kernel(vertices: wp.array3d(dtype=wp.vec4), cell_keep: wp.array3d(dtype=wp.uint8), out: wp.array3d(dtype=wp.float32)):
     view, i, j = wp.tid()
     if cell_keep[view, i, j] == wp.uint8(0):
         return
-    s = screen[view, i, j] + screen[view, i, j + 1] + screen[view, i + 1, j] + screen[view, i + 1, j + 1]
+    s = vertices[view, i, j] + vertices[view, i, j + 1] + vertices[view, i + 1, j] + vertices[view, i + 1, j + 1]
     out[view, i, j] = s[0] + s[1] + s[2]
 
 
@@ -73,21 +73,21 @@ def main() -> None:
         stage.run()
         d, ws = stage.device, stage.workspace
         call = dict(size1=(size, size), workspace=ws, device=d, out=stage.keys)
-        reference = raster.rasterize_grid(stage.screen, stage.cells, **call).numpy()
+        reference = raster.rasterize_grid(stage.vertices, stage.cells, **call).numpy()
         print(f"B={b}: {stage.cells_drawn():.0%} of cells drawn, queued large triangles {int(ws.large_count.numpy()[0]):,} "
               f"(capacity {ws.large.shape[0]:,})")
         for _ in range(3 if not d.is_cpu else 0):  # the last of three calls, after warm-up
             with wp.ScopedTimer("rasterize_grid", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
-                raster.rasterize_grid(stage.screen, stage.cells, **call)
+                raster.rasterize_grid(stage.vertices, stage.cells, **call)
         for r in timer.timing_results if not d.is_cpu else []:
             print(f"  {r.name:<60} {r.elapsed:8.3f} ms")
         floor = wp.zeros(tuple(stage.cells.shape), dtype=wp.float32, device=d)
         rows = [
-            ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.screen, stage.cells], outputs=[floor], device=d)),
+            ("floor: read each cell's corners", lambda: wp.launch(read_corners_kernel, tuple(stage.cells.shape), inputs=[stage.vertices, stage.cells], outputs=[floor], device=d)),
             ("floor: fill the keys", lambda: stage.keys.fill_(raster.EMPTY_KEY)),
             ("floor: an atomic min per key (atom)", lambda: wp.launch(atomic_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
             ("floor: an atomic min per key (red)", lambda: wp.launch(reduce_min_floor_kernel, tuple(stage.keys.shape), outputs=[stage.keys], device=d)),
-            ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.screen, stage.cells, **call)),
+            ("rasterize_grid, defaults", lambda: raster.rasterize_grid(stage.vertices, stage.cells, **call)),
         ]
         timed = {}
         for name, fn in rows:
@@ -100,7 +100,7 @@ def main() -> None:
         configs = [(direct, 256, None) for direct in (0, 1, 2, 4)] + [(1, large, None) for large in (64, 128, 512, 1024)]
         configs += [(direct, 256, regs) for regs in caps[1:] for direct in (0, 1, 2)]
         for direct, large, regs in configs:
-            fn = lambda: raster.rasterize_grid(stage.screen, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
+            fn = lambda: raster.rasterize_grid(stage.vertices, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
                                                max_registers=regs, **call)
             ms = time_it(fn, args.device, 2, 10)
             same = np.array_equal(stage.keys.numpy(), reference)

@@ -26,12 +26,11 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def write_grid_floor(depth_rel: wp.array3d(dtype=float), view: int, y: int, x: int, out_depth: wp.array3d(dtype=float),
-                     out_screen: wp.array3d(dtype=wp.vec3), out_cells: wp.array3d(dtype=wp.uint8)):
-    # grid_from_relative_depth's bytes: the shared relative depth in, depth0, screen and the cell mask out
+def write_grid_floor(depth_rel: wp.array3d(dtype=float), view: int, y: int, x: int,
+                     out_vertices: wp.array3d(dtype=wp.vec4), out_cells: wp.array3d(dtype=wp.uint8)):
+    # grid_from_relative_depth's bytes: the shared relative depth in, the vertices and the cell mask out
     d = depth_rel[0, y, x]
-    out_depth[view, y, x] = d
-    out_screen[view, y, x] = wp.vec3(d, d, d)
+    out_vertices[view, y, x] = wp.vec4(d, d, d, d)
     if y < out_cells.shape[1] and x < out_cells.shape[2]:
         out_cells[view, y, x] = wp.uint8(d > 0.5)
 
@@ -49,19 +48,18 @@ def write_resolve_floor(keys: wp.array3d(dtype=wp.uint64), view: int, y: int, x:
 
 
 @wp.kernel
-def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
-                  out_cells: wp.array3d(dtype=wp.uint8)):
+def grid_floor_3d(depth_rel: wp.array3d(dtype=float), out_vertices: wp.array3d(dtype=wp.vec4), out_cells: wp.array3d(dtype=wp.uint8)):
     view, y, x = wp.tid()
-    write_grid_floor(depth_rel, view, y, x, out_depth, out_screen, out_cells)
+    write_grid_floor(depth_rel, view, y, x, out_vertices, out_cells)
 
 
 @wp.kernel
-def grid_floor_flat(grid: GridIndex, depth_rel: wp.array3d(dtype=float), out_depth: wp.array3d(dtype=float), out_screen: wp.array3d(dtype=wp.vec3),
+def grid_floor_flat(grid: GridIndex, depth_rel: wp.array3d(dtype=float), out_vertices: wp.array3d(dtype=wp.vec4),
                     out_cells: wp.array3d(dtype=wp.uint8)):
     index = wp.tid()
-    if index < out_depth.shape[0] * out_depth.shape[1] * out_depth.shape[2]:
+    if index < out_vertices.shape[0] * out_vertices.shape[1] * out_vertices.shape[2]:
         vij = unravel_grid_index(grid, index)
-        write_grid_floor(depth_rel, vij[0], vij[1], vij[2], out_depth, out_screen, out_cells)
+        write_grid_floor(depth_rel, vij[0], vij[1], vij[2], out_vertices, out_cells)
 
 
 @wp.kernel
@@ -81,11 +79,11 @@ def resolve_floor_flat(grid: GridIndex, keys: wp.array3d(dtype=wp.uint64), out_v
 
 
 @wp.kernel
-def visibility_floor_3d(keys: wp.array3d(dtype=wp.uint64), screen: wp.array3d(dtype=wp.vec3), depth0: wp.array3d(dtype=float),
+def visibility_floor_3d(keys: wp.array3d(dtype=wp.uint64), vertices: wp.array3d(dtype=wp.vec4),
                         out_corr: wp.array3d(dtype=wp.vec2), out_visible: wp.array3d(dtype=wp.uint8)):
     view, y, x = wp.tid()
-    s = screen[view, y, x]
-    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF))) + depth0[view, y, x]
+    s = vertices[view, y, x]
+    f = float(int(keys[view, y, x] & wp.uint64(0xFFFF))) + s[3]
     out_corr[view, y, x] = wp.vec2(s[0], s[1])
     out_visible[view, y, x] = wp.uint8(f > s[2])
 
@@ -124,13 +122,13 @@ def main() -> None:
         grid = grid_index(size, size)  # the flat launches unravel by multiplication (kernels.grid_index)
         rows = [
             ("grid_from_relative_depth", 17, stage.prepare),
-            ("  floor, 3-D launch", 17, lambda: wp.launch(grid_floor_3d, st.depth0.shape, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
-            ("  floor, flat launch", 17, lambda: wp.launch(grid_floor_flat, flat, inputs=[grid, st.depth_rel.reshape((1, size, size))], outputs=[st.depth0, st.screen, st.cells], device=d)),
-            ("resolve_pixels", 33, lambda: raster.resolve_pixels(st.keys, st.screen, st.depth0, st.image, device=d, out=px)),
+            ("  floor, 3-D launch", 17, lambda: wp.launch(grid_floor_3d, st.vertices.shape, inputs=[st.depth_rel.reshape((1, size, size))], outputs=[st.vertices, st.cells], device=d)),
+            ("  floor, flat launch", 17, lambda: wp.launch(grid_floor_flat, flat, inputs=[grid, st.depth_rel.reshape((1, size, size))], outputs=[st.vertices, st.cells], device=d)),
+            ("resolve_pixels", 33, lambda: raster.resolve_pixels(st.keys, st.vertices, st.image, device=d, out=px)),
             ("  floor, 3-D launch", 33, lambda: wp.launch(resolve_floor_3d, st.keys.shape, inputs=[st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
             ("  floor, flat launch", 33, lambda: wp.launch(resolve_floor_flat, flat, inputs=[grid, st.keys], outputs=[px.valid, px.depth, px.corr, px.attributes], device=d)),
-            ("resolve_source_visibility", 33, lambda: raster.resolve_source_visibility(st.keys, st.screen, st.depth0, st.cells, device=d, out=st.source)),
-            ("  floor, 3-D launch", 33, lambda: wp.launch(visibility_floor_3d, st.keys.shape, inputs=[st.keys, st.screen, st.depth0], outputs=[vis_corr, vis], device=d)),
+            ("resolve_source_visibility", 33, lambda: raster.resolve_source_visibility(st.keys, st.vertices, st.cells, device=d, out=st.source)),
+            ("  floor, 3-D launch", 33, lambda: wp.launch(visibility_floor_3d, st.keys.shape, inputs=[st.keys, st.vertices], outputs=[vis_corr, vis], device=d)),
         ]
         print(f"B={b}, {size}²: {'launch':<28} {'ms':>8} {'B/px':>5} {'GB/s':>7} {'at copy rate':>13}")
         for name, bytes_per_pixel, fn in rows:

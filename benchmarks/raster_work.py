@@ -17,16 +17,17 @@ from anymatch_warp.kernels import raster
 from bench_geometry import DEPTHS, WarpStage, make_inputs
 
 
-def triangle_boxes(screen: np.ndarray, cells: np.ndarray, size1: int, near: float = 1e-3):
-    """Per triangle (both k of every cell): float corners, the clipped pixel box, and which are
-    valid (drawn cell, before the near plane, inside the guard band, a pixel centre in the box)."""
+def triangle_boxes(vertices: np.ndarray, cells: np.ndarray, size1: int, near: float = 1e-3):
+    """Per triangle (both k of every cell) of the (B, H, W, 4) ``vertices``: float corners, the
+    clipped pixel box, and which are valid (drawn cell, before the near plane, inside the guard
+    band, a pixel centre in the box)."""
     out = []
     for k in (0, 1):
-        rows_a, cols_a = slice(0, -1), slice(k, screen.shape[2] - 1 + k)
-        rows_b, cols_b = slice(k, screen.shape[1] - 1 + k), slice(1, None)
-        a, b, c = screen[:, rows_a, cols_a], screen[:, rows_b, cols_b], screen[:, 1:, :-1]
-        xs, ys, zs = (np.stack([a[..., d], b[..., d], c[..., d]]).astype(np.float64) for d in range(3))
-        ok = (cells > 0) & (zs.min(0) >= near) & (np.abs(xs).max(0) < raster.GUARD_PX) & (np.abs(ys).max(0) < raster.GUARD_PX)
+        rows_a, cols_a = slice(0, -1), slice(k, vertices.shape[2] - 1 + k)
+        rows_b, cols_b = slice(k, vertices.shape[1] - 1 + k), slice(1, None)
+        a, b, c = vertices[:, rows_a, cols_a], vertices[:, rows_b, cols_b], vertices[:, 1:, :-1]
+        xs, ys, inv_zs = (np.stack([a[..., d], b[..., d], c[..., d]]).astype(np.float64) for d in range(3))
+        ok = (cells > 0) & (inv_zs.min(0) > 0) & (inv_zs.max(0) <= 1 / near) & (np.abs(xs).max(0) < raster.GUARD_PX) & (np.abs(ys).max(0) < raster.GUARD_PX)
         x0, x1 = np.maximum(0, np.ceil(xs.min(0))), np.minimum(size1 - 1, np.floor(xs.max(0)))
         y0, y1 = np.maximum(0, np.ceil(ys.min(0))), np.minimum(size1 - 1, np.floor(ys.max(0)))
         ok &= (x1 >= x0) & (y1 >= y0)
@@ -58,7 +59,7 @@ def main() -> None:
     stage = WarpStage("cpu", *make_inputs(s, b, depth=args.depth))
     stage.run()
     hits = wp.zeros(stage.keys.shape, dtype=wp.int32, device="cpu")
-    raster.rasterize_grid(stage.screen, stage.cells, size1=(s, s), device="cpu", out=stage.keys, out_hits=hits)
+    raster.rasterize_grid(stage.vertices, stage.cells, size1=(s, s), device="cpu", out=stage.keys, out_hits=hits)
     h = hits.numpy().reshape(b, -1)
     print(f"{b} views at {s}²: covered fraction of view 1 median {np.median((h > 0).mean(1)):.2f}; "
           f"hits per view-1 pixel median {np.median(h.sum(1) / h.shape[1]):.2f}; {h.sum() / 1e6:.1f} M hits")
@@ -66,7 +67,7 @@ def main() -> None:
     print(f"{stage.cells_drawn():.1%} of cells drawn")
     small = small_tests = large = large_box = large_spans = 0
     box_sizes = []  # box pixels of every triangle of a drawn cell (0: none, or rejected)
-    for xs, ys, x0, x1, y0, y1, ok in triangle_boxes(stage.screen.numpy(), cells, s):
+    for xs, ys, x0, x1, y0, y1, ok in triangle_boxes(stage.vertices.numpy(), cells, s):
         box = np.where(ok, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
         box_sizes.append(box[cells > 0])
         is_large = box > args.large_pixels

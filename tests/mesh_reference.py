@@ -31,6 +31,16 @@ def project(points, K):
     return np.stack([np.where(z > 0, u, 0), np.where(z > 0, v, 0), z], -1)
 
 
+def screen_of(vertices):
+    """(B, H, W, 3) float64 (u, v, z1) of the kernels' (B, H, W, 4) vertices (u, v, 1/z1, z0);
+    z1 = 0 where the vertex is behind camera 1 (1/z1 = 0), which every near test rejects."""
+    v = np.asarray(vertices, np.float64)
+    inv_z = v[..., 2]
+    with np.errstate(divide="ignore"):
+        z = np.where(inv_z > 0, 1.0 / inv_z, 0.0)
+    return np.concatenate([v[..., :2], z[..., None]], -1)
+
+
 def cull(depth, rtol):
     c = np.stack([depth[:, :-1, :-1], depth[:, :-1, 1:], depth[:, 1:, :-1], depth[:, 1:, 1:]], 0).astype(np.float64)
     lo, hi = c.min(0), c.max(0)

@@ -73,7 +73,19 @@ def test_unproject_transform_project_match_reference(device, rng):
     want = ref.project(want1, K1)
     np.testing.assert_allclose(s, want, rtol=1e-5, atol=1e-3)
     fused = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device).numpy()
-    np.testing.assert_allclose(fused, want, rtol=1e-5, atol=1e-3)
+    np.testing.assert_array_equal(fused[..., :2], s[..., :2])  # the same (u, v) as the three launches
+    np.testing.assert_allclose(fused[..., 2], 1 / want[..., 2], rtol=1e-5)
+    np.testing.assert_array_equal(fused[..., 3], depth)
+
+
+def test_grid_vertices_behind_the_camera_have_zero_inverse_depth(device):
+    depth = np.array([[[1.0, 2.0, 0.5]]], np.float32)
+    K = np.eye(3, dtype=np.float32)[None]
+    T = np.eye(4, dtype=np.float32)[None]
+    T[0, 2, 3] = -1.5  # camera 1 between the vertices' depths: z1 = -0.5, 0.5, -1
+    v = geometry.project_grid_vertices(depth, K, T, K, device=device).numpy()[0, 0]
+    np.testing.assert_array_equal(v[[0, 2]], [[0, 0, 0, 1], [0, 0, 0, 0.5]])
+    np.testing.assert_allclose(v[1], [4, 0, 2, 2], rtol=1e-6)  # (2, 0, 0.5) in camera 1
 
 
 def test_project_behind_camera_gives_finite_placeholder(device):
@@ -106,11 +118,12 @@ def test_grid_from_relative_depth_equals_the_three_launches(device, rng, per_vie
     T = random_poses(rng, b).astype(np.float32)
     src = depth_rel if per_view_depth else depth_rel[0]
     depth0 = geometry.perturb_depth(src, alpha, beta, device=device)
-    want = (depth0, geometry.project_grid_vertices(depth0, K0, T, K1, device=device), geometry.cull_depth_edges(depth0, rtol=0.1, device=device))
+    want = (geometry.project_grid_vertices(depth0, K0, T, K1, device=device), geometry.cull_depth_edges(depth0, rtol=0.1, device=device))
     got = geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1, rtol=0.1, device=device)
     for g, e in zip(got, want):
         np.testing.assert_array_equal(g.numpy(), e.numpy())
-    cells = got[2].numpy()
+    np.testing.assert_array_equal(got[0].numpy()[..., 3], depth0.numpy())
+    cells = got[1].numpy()
     assert 0 < cells.mean() < 1
     with pytest.raises(ShapeError, match="K1"):
         geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1[:2], device=device)
@@ -127,11 +140,11 @@ def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
 
 def test_rasterize_matches_brute_force_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, rtol=0.04, device=device)
     hits = wp.zeros((depth.shape[0], *size1), dtype=wp.int32, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, near=1e-3, device=device, out_hits=hits).numpy()
-    s_np, c_np = screen.numpy(), cells.numpy()
+    keys = raster.rasterize_grid(vertices, cells, size1=size1, near=1e-3, device=device, out_hits=hits).numpy()
+    s_np, c_np = ref.screen_of(vertices.numpy()), cells.numpy()
     winner, zbuf, ref_hits = ref.rasterize(s_np, c_np, size1, 1e-3)
     empty = keys == raster.EMPTY_KEY
     np.testing.assert_array_equal(empty, winner < 0)  # exact coverage
@@ -154,12 +167,12 @@ def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     K0 = random_intrinsics(rng, 2, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
     K1 = random_intrinsics(rng, 2, *size1, f=(5.0, 6.0), c=(0.45, 0.55))
     T = random_poses(rng, 2, angle=0.3, trans=0.05)  # slanted: thin triangles across many rows
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
     hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-    ws = raster.make_raster_workspace(screen.shape, large_capacity=1 << 10 if queued else 0, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, large_pixels=8, workspace=ws, device=device, out_hits=hits).numpy()
-    s_np = screen.numpy()
+    ws = raster.make_raster_workspace(vertices.shape, large_capacity=1 << 10 if queued else 0, device=device)
+    keys = raster.rasterize_grid(vertices, cells, size1=size1, large_pixels=8, workspace=ws, device=device, out_hits=hits).numpy()
+    s_np = ref.screen_of(vertices.numpy())
     widths = np.ptp(s_np[..., 0], axis=2)  # the view-1 span of each grid row: ~6 px per cell
     assert np.median(widths) > 5 * (w - 1)
     winner, zbuf, ref_hits = ref.rasterize(s_np, cells.numpy(), size1, 1e-3)
@@ -169,10 +182,10 @@ def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     assert (ref_hits > 0).mean() > 0.3
 
 
-def _largest_pixel_pass_box(screen: np.ndarray, size1: tuple[int, int]) -> int:
+def _largest_pixel_pass_box(vertices: np.ndarray, size1: tuple[int, int]) -> int:
     """The most box pixels of a triangle 0 (corners (i, j), (i, j+1), (i+1, j)) that the pixel pass
     draws (corners spanning < SMALL_EXTENT_PX), from the snapped corners as the kernels box them."""
-    snapped = np.round(screen[..., :2].astype(np.float64) * raster.SUBPIXEL_SCALE).astype(np.int64)
+    snapped = np.round(vertices[..., :2].astype(np.float64) * raster.SUBPIXEL_SCALE).astype(np.int64)
     corners = np.stack([snapped[:, :-1, :-1], snapped[:, :-1, 1:], snapped[:, 1:, :-1]])
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     first = np.maximum(0, (lo + raster.SUBPIXEL_ROUND_UP) >> raster.SUBPIXEL_BITS)
@@ -192,16 +205,16 @@ def test_pixel_pass_at_its_int32_limit_matches_brute_force_reference(device, rng
     K0 = random_intrinsics(rng, 2, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
     K1 = random_intrinsics(rng, 2, *size1, f=(1.1, 1.5), c=(0.45, 0.55))  # cells ~60 px wide
     T = random_poses(rng, 2, angle=0.3, trans=0.02)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, rtol=0.5, device=device)
-    assert _largest_pixel_pass_box(screen.numpy(), size1) > 1000  # a box of over 1,000 pixels in the pixel pass
-    winner, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    assert _largest_pixel_pass_box(vertices.numpy(), size1) > 1000  # a box of over 1,000 pixels in the pixel pass
+    winner, _, ref_hits = ref.rasterize(ref.screen_of(vertices.numpy()), cells.numpy(), size1, 1e-3)
     assert (ref_hits > 0).mean() > 0.3
-    ws = raster.make_raster_workspace(screen.shape, device=device)
+    ws = raster.make_raster_workspace(vertices.shape, device=device)
     runs = []
     for direct in (0, 1 << 16):  # all pooled; each lane its own
         hits = wp.zeros((2, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 16, workspace=ws,
+        keys = raster.rasterize_grid(vertices, cells, size1=size1, direct_pixels=direct, large_pixels=1 << 16, workspace=ws,
                                      device=device, out_hits=hits).numpy()
         assert int(ws.large_count.numpy()[0]) > 0  # the queue drew too
         np.testing.assert_array_equal(keys == raster.EMPTY_KEY, winner < 0)
@@ -213,13 +226,13 @@ def test_pixel_pass_at_its_int32_limit_matches_brute_force_reference(device, rng
 def test_resolve_matches_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
     attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], 4)).astype(np.float32)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, device=device)
-    out = raster.resolve_pixels(keys, screen, depth, attributes, device=device)
+    keys = raster.rasterize_grid(vertices, cells, size1=size1, device=device)
+    out = raster.resolve_pixels(keys, vertices, attributes, device=device)
     k = keys.numpy()
     winner = np.where(k == raster.EMPTY_KEY, -1, (k & np.uint64(0xFFFFFFFF)).astype(np.int64))
-    d1, corr, attr = ref.resolve(winner, screen.numpy(), depth, attributes[None])
+    d1, corr, attr = ref.resolve(winner, ref.screen_of(vertices.numpy()), depth, attributes[None])
     valid = winner >= 0
     np.testing.assert_array_equal(out.valid.numpy().astype(bool), valid)
     np.testing.assert_allclose(out.depth.numpy(), d1, rtol=1e-5, atol=1e-7)
@@ -236,9 +249,11 @@ def test_launch_functions_reject_bad_shapes(device):
     with pytest.raises(ShapeError, match="trailing"):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.ones((1, 4, 4), np.float32), device=device)
     with pytest.raises(ShapeError, match="cell_keep"):
-        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 4, 4), np.uint8), size1=(4, 4), device=device)
+        raster.rasterize_grid(np.zeros((1, 4, 4, 4), np.float32), np.ones((1, 4, 4), np.uint8), size1=(4, 4), device=device)
     with pytest.raises(InvalidValueError, match="near"):
-        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
+        raster.rasterize_grid(np.zeros((1, 4, 4, 4), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), near=0, device=device)
+    with pytest.raises(ShapeError, match="vertices"):  # (u, v, z) without the inverse depth and z0
+        raster.rasterize_grid(np.zeros((1, 4, 4, 3), np.float32), np.ones((1, 3, 3), np.uint8), size1=(4, 4), device=device)
     with pytest.raises(ShapeError, match="out"):
         geometry.unproject_depth(np.ones((1, 4, 4), np.float32), np.eye(3, dtype=np.float32)[None], device=device, out=wp.empty((1, 4, 5), dtype=wp.vec3, device=device))
 
@@ -255,13 +270,13 @@ def test_flat_launches_reject_index_overflow():
 
 def test_source_visibility_matches_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
-    keys = raster.rasterize_grid(screen, cells, size1=size1, device=device)
-    corr, visible = raster.resolve_source_visibility(keys, screen, depth, cells, rtol=1e-2, device=device)
+    keys = raster.rasterize_grid(vertices, cells, size1=size1, device=device)
+    corr, visible = raster.resolve_source_visibility(keys, vertices, cells, rtol=1e-2, device=device)
     k = keys.numpy()
     winner = np.where(k == raster.EMPTY_KEY, -1, (k & np.uint64(0xFFFFFFFF)).astype(np.int64))
-    want_corr, want_visible = ref.source_visibility(winner, screen.numpy(), depth, cells.numpy(), 1e-3, 1e-2)
+    want_corr, want_visible = ref.source_visibility(winner, ref.screen_of(vertices.numpy()), depth, cells.numpy(), 1e-3, 1e-2)
     np.testing.assert_allclose(corr.numpy(), want_corr, atol=1e-4)
     np.testing.assert_array_equal(visible.numpy().astype(bool), want_visible)
     assert want_visible.any() and not want_visible.all()
@@ -274,12 +289,12 @@ def test_cpu_and_cuda_results_are_bit_identical():
     image = rng.uniform(0, 255, (40, 48, 3)).astype(np.float32)
     outs = {}
     for dev in ("cpu", "cuda:0"):
-        screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=dev)
+        vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=dev)
         cells = geometry.cull_depth_edges(depth, device=dev)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, device=dev)
-        px = raster.resolve_pixels(keys, screen, depth, image, device=dev)
-        corr0, vis0 = raster.resolve_source_visibility(keys, screen, depth, cells, device=dev)
-        outs[dev] = [a.numpy() for a in (screen, keys, px.depth, px.corr, px.attributes, corr0, vis0)]
+        keys = raster.rasterize_grid(vertices, cells, size1=size1, device=dev)
+        px = raster.resolve_pixels(keys, vertices, image, device=dev)
+        corr0, vis0 = raster.resolve_source_visibility(keys, vertices, cells, device=dev)
+        outs[dev] = [a.numpy() for a in (vertices, keys, px.depth, px.corr, px.attributes, corr0, vis0)]
     for a, b in zip(outs["cpu"], outs["cuda:0"]):
         np.testing.assert_array_equal(a, b)
 
@@ -291,8 +306,8 @@ def _scene_of_uneven_triangles(rng, device):
     K0 = random_intrinsics(rng, 3, h, w, f=(0.9, 1.1), c=(0.45, 0.55))
     K1 = random_intrinsics(rng, 3, *size1, f=(1.0, 4.0), c=(0.45, 0.55))
     T = random_poses(rng, 3, angle=0.3, trans=0.1)
-    screen = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
-    return screen, geometry.cull_depth_edges(depth, rtol=0.5, device=device), size1
+    vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
+    return vertices, geometry.cull_depth_edges(depth, rtol=0.5, device=device), size1
 
 
 @pytest.mark.parametrize("direct_pixels, max_registers", [(0, None), (0, 64), (1, None), (2, None), (4, 64), (1 << 10, None)])
@@ -303,18 +318,18 @@ def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_
     fill rule's hit counts of the brute-force reference, on a scene of 1 to ~100-pixel triangles,
     some of them queued. On the CPU a warp is one lane, which draws its own pixels whatever the
     setting."""
-    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
-    ws = raster.make_raster_workspace(screen.shape, device=device)
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    ws = raster.make_raster_workspace(vertices.shape, device=device)
     runs = []
     for direct, regs in ((0, 0), (direct_pixels, max_registers)):
         hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-        keys = raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=direct, large_pixels=32, max_registers=regs, workspace=ws,
+        keys = raster.rasterize_grid(vertices, cells, size1=size1, direct_pixels=direct, large_pixels=32, max_registers=regs, workspace=ws,
                                      device=device, out_hits=hits)
         runs.append((keys.numpy(), hits.numpy(), int(ws.large_count.numpy()[0])))
     np.testing.assert_array_equal(runs[1][0], runs[0][0])
     np.testing.assert_array_equal(runs[1][1], runs[0][1])
     assert runs[1][2] == runs[0][2] > 0
-    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    _, _, ref_hits = ref.rasterize(ref.screen_of(vertices.numpy()), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
@@ -326,11 +341,11 @@ def test_load_kernels_loads_the_drawing_kernel_the_defaults_launch(device, rng, 
     load_kernels(device)
     expected = raster.default_drawing_kernel(device)
     assert expected.module.execs  # compiled and loaded before any launch
-    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
     launched = []
     real_launch = wp.launch
     monkeypatch.setattr(wp, "launch", lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
-    raster.rasterize_grid(screen, cells, size1=size1, device=device)
+    raster.rasterize_grid(vertices, cells, size1=size1, device=device)
     assert launched[0] is expected
 
 
@@ -338,13 +353,13 @@ def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels
     """A triangle too large for the pixel pass is queued even when its lane could draw it
     (direct_pixels > large_pixels), so when the queue overflows, the overflow launch,
     which draws every such triangle, draws none a second time: the hits stay the fill rule's."""
-    screen, cells, size1 = _scene_of_uneven_triangles(rng, device)
-    ws = raster.make_raster_workspace(screen.shape, large_capacity=1, device=device)
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    ws = raster.make_raster_workspace(vertices.shape, large_capacity=1, device=device)
     hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
-    raster.rasterize_grid(screen, cells, size1=size1, direct_pixels=1 << 20, large_pixels=4, workspace=ws,
+    raster.rasterize_grid(vertices, cells, size1=size1, direct_pixels=1 << 20, large_pixels=4, workspace=ws,
                           device=device, out_hits=hits)
     assert int(ws.large_count.numpy()[0]) > 1  # the queue overflowed
-    _, _, ref_hits = ref.rasterize(screen.numpy(), cells.numpy(), size1, 1e-3)
+    _, _, ref_hits = ref.rasterize(ref.screen_of(vertices.numpy()), cells.numpy(), size1, 1e-3)
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
 
 
@@ -359,14 +374,14 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     K = random_intrinsics(rng, 2, h, w, f=(0.9, 1.0), c=(0.5, 0.5))
     T = random_poses(rng, 2, angle=0.05, trans=0.0)
     T[:, 2, 3] = -0.92 if size < 100 else -0.5  # towards the surface: ~10× (boxes of 100+ pixels > RASTER_LANES) or 2×
-    screen = geometry.project_grid_vertices(depth, K.astype(np.float32), T.astype(np.float32), K.astype(np.float32), device=device)
+    vertices = geometry.project_grid_vertices(depth, K.astype(np.float32), T.astype(np.float32), K.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
     plain_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    no_queue = raster.make_raster_workspace(screen.shape, large_capacity=0, device=device)
-    plain = raster.rasterize_grid(screen, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
-    ws = raster.make_raster_workspace(screen.shape, large_capacity=capacity, device=device)
+    no_queue = raster.make_raster_workspace(vertices.shape, large_capacity=0, device=device)
+    plain = raster.rasterize_grid(vertices, cells, size1=(h, w), workspace=no_queue, device=device, out_hits=plain_hits)
+    ws = raster.make_raster_workspace(vertices.shape, large_capacity=capacity, device=device)
     split_hits = wp.zeros((2, h, w), dtype=wp.int32, device=device)
-    split = raster.rasterize_grid(screen, cells, size1=(h, w), direct_pixels=0, large_pixels=large_pixels, workspace=ws,
+    split = raster.rasterize_grid(vertices, cells, size1=(h, w), direct_pixels=0, large_pixels=large_pixels, workspace=ws,
                                   device=device, out_hits=split_hits)
     np.testing.assert_array_equal(split.numpy(), plain.numpy())
     np.testing.assert_array_equal(split_hits.numpy(), plain_hits.numpy())
@@ -378,5 +393,5 @@ def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, 
     if size > 100:
         assert raster.RASTER_GROUPS < queued <= capacity
         return
-    s_np = screen.numpy()
+    s_np = vertices.numpy()
     assert np.ptp(s_np[0, :2, :2, 0]) > 8  # neighbouring vertices ≥ 8 px apart: boxes beyond the lane count

@@ -124,11 +124,11 @@ def test_tilted_plane_is_covered_once_without_cracks(device):
     K1[1, 1] *= 1.6
     T = pose((1.0, -1.5, 2.0), (0.02, -0.01, 0.03))
     s32 = lambda a: a[None].astype(np.float32)  # noqa: E731
-    screen = geometry.project_grid_vertices(s32(depth), s32(K0), s32(T), s32(K1), device=device)
+    vertices = geometry.project_grid_vertices(s32(depth), s32(K0), s32(T), s32(K1), device=device)
     cells = geometry.cull_depth_edges(s32(depth), device=device)
     assert cells.numpy().all()
     hits = wp.zeros((1, h, w), dtype=wp.int32, device=device)
-    raster.rasterize_grid(screen, cells, size1=(h, w), device=device, out_hits=hits)
+    raster.rasterize_grid(vertices, cells, size1=(h, w), device=device, out_hits=hits)
     np.testing.assert_array_equal(hits.numpy(), 1)
 
 

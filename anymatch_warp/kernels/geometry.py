@@ -5,6 +5,12 @@ Conventions (DESIGN.md): OpenCV camera axes (x right, y down, z forward), z-dept
 value, the centre of pixel (row i, column j) at (x = j, y = i), ``K`` 3×3 in pixels with zero skew,
 ``T_0to1`` maps camera-0 points to camera 1: X1 = R·X0 + t.
 
+The grid mesh's vertices are handed to the rasteriser as one ``wp.vec4`` each, ``(u, v, 1/z1,
+z0)``: the vertex's pixel in view 1, its inverse depth there (what perspective-correct
+interpolation and the depth plane need, so no kernel divides by a corner's depth), and its depth
+in view 0. Sixteen bytes load and store as one aligned 128-bit access on CUDA; a ``vec3`` and a
+separate depth were four 32-bit accesses in two arrays.
+
 Every launch function takes ``wp.array``s, torch tensors (zero-copy) or numpy arrays, batched over
 B views, and returns ``wp.array``s on the launch device.
 """
@@ -60,6 +66,17 @@ def project_point(p: wp.vec3, K: wp.mat33) -> wp.vec3:
         return wp.vec3(0.0, 0.0, p[2])
     inv_z = 1.0 / p[2]  # one division for u and v
     return wp.vec3(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], p[2])
+
+
+@wp.func
+def project_vertex(p: wp.vec3, K: wp.mat33, depth0: float) -> wp.vec4:
+    """Camera-1 point of a grid vertex → (u, v, 1/z, depth0): ``project_point``'s (u, v) with
+    the inverse depth in place of z, and the vertex's view-0 depth. Points with z ≤ 0 give
+    (0, 0, 0, depth0): an inverse depth of 0 marks a vertex behind camera 1."""
+    if p[2] <= 0.0:
+        return wp.vec4(0.0, 0.0, 0.0, depth0)
+    inv_z = 1.0 / p[2]
+    return wp.vec4(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], inv_z, depth0)
 
 
 @wp.func
@@ -121,12 +138,13 @@ def project_grid_vertices_kernel(
     K0: wp.array(dtype=wp.mat33),
     T_0to1: wp.array(dtype=wp.mat44),
     K1: wp.array(dtype=wp.mat33),
-    out_screen: wp.array3d(dtype=wp.vec3),
+    out_vertices: wp.array3d(dtype=wp.vec4),
 ):
-    # unproject → transform → project fused: one read of depth, one write of (u, v, z)
+    # unproject → transform → project fused: one read of depth, one write of (u, v, 1/z, depth)
     view, y, x = wp.tid()
-    p0 = unproject_pixel(float(x), float(y), depth[view, y, x], K0[view])
-    out_screen[view, y, x] = project_point(transform_point(T_0to1[view], p0), K1[view])
+    d = depth[view, y, x]
+    p0 = unproject_pixel(float(x), float(y), d, K0[view])
+    out_vertices[view, y, x] = project_vertex(transform_point(T_0to1[view], p0), K1[view], d)
 
 
 @wp.kernel
@@ -148,16 +166,16 @@ def grid_from_relative_depth_kernel(
     T_0to1: wp.array(dtype=wp.mat44),
     K1: wp.array(dtype=wp.mat33),
     rtol: float,
-    out_depth: wp.array(dtype=float),
-    out_screen: wp.array(dtype=wp.vec3),
+    out_vertices: wp.array(dtype=wp.vec4),
     out_cell_keep: wp.array(dtype=wp.uint8),
 ):
-    # perturb → project → cull fused, one thread per vertex: the depth is written once and never
-    # read back; the cell at the vertex's lower right recomputes its three other corners' depths
-    # (the relative depth, shared by all views, stays in cache), so each view moves 17 bytes a
-    # vertex instead of the three launches' 25. One thread per vertex of ``grid`` (B, H, W), on
-    # flat arrays: depth_rel (1 or B)·H·W, the outputs B·H·W and B·(H−1)·(W−1) (an index into a
-    # 3-D array costs three wraps and three 64-bit stride products per access).
+    # perturb → project → cull fused, one thread per vertex: the depth is written once (in the
+    # vertex) and never read back; the cell at the vertex's lower right recomputes its three
+    # other corners' depths (the relative depth, shared by all views, stays in cache), so each
+    # view moves 17 bytes a vertex instead of the three launches' 25. One thread per vertex of
+    # ``grid`` (B, H, W), on flat arrays: depth_rel (1 or B)·H·W, the outputs B·H·W and
+    # B·(H−1)·(W−1) (an index into a 3-D array costs three wraps and three 64-bit stride
+    # products per access).
     vertex = wp.tid()
     vyx = unravel_grid_index(grid, vertex)
     view = vyx[0]
@@ -169,9 +187,8 @@ def grid_from_relative_depth_kernel(
     a = alpha[view]
     b = beta[view]
     d00 = perturb_depth_value(depth_rel[src], a, b, eps)
-    out_depth[vertex] = d00
     p0 = unproject_pixel(float(x), float(y), d00, K0[view])
-    out_screen[vertex] = project_point(transform_point(T_0to1[view], p0), K1[view])
+    out_vertices[vertex] = project_vertex(transform_point(T_0to1[view], p0), K1[view], d00)
     if y < height - 1 and x < width - 1:
         d01 = perturb_depth_value(depth_rel[src + 1], a, b, eps)
         d10 = perturb_depth_value(depth_rel[src + width], a, b, eps)
@@ -286,7 +303,8 @@ def project_points(points: Any, K: Any, *, device: Any = None, out: wp.array | N
 
 
 def project_grid_vertices(depth: Any, K0: Any, T_0to1: Any, K1: Any, *, device: Any = None, out: wp.array | None = None) -> wp.array:
-    """unproject_depth → transform_points → project_points in one pass (the mesh's vertices in view 1).
+    """unproject_depth → transform_points → project_points in one pass: the grid mesh's vertices
+    as the rasteriser and the resolve kernels read them.
 
     Args:
         depth: (B, H, W) float32 z-depth of view 0, 0 = no value.
@@ -294,7 +312,9 @@ def project_grid_vertices(depth: Any, K0: Any, T_0to1: Any, K1: Any, *, device: 
         T_0to1: (B, 4, 4) float32 poses.
 
     Returns:
-        (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_points``' encoding).
+        (B, H, W) wp.vec4 (u, v, 1/z1, z0) of every view-0 pixel: its pixel coordinates (u, v) in
+        view 1 (``project_points``' values), its inverse z-depth in view 1 (0 where z1 ≤ 0:
+        behind camera 1, with u = v = 0) and its view-0 depth ``depth``.
     """
     device = same_device({"depth": depth, "K0": K0}, device)
     sizes: dict[str, int] = {}
@@ -304,7 +324,7 @@ def project_grid_vertices(depth: Any, K0: Any, T_0to1: Any, K1: Any, *, device: 
         a = to_warp(value, name, dtype, device)
         check_shape(name, a, ("B",), sizes)
         arrays.append(a)
-    out = output(out, "out", tuple(d.shape), wp.vec3, device)
+    out = output(out, "out", tuple(d.shape), wp.vec4, device)
     wp.launch(project_grid_vertices_kernel, dim=d.shape, inputs=[d, *arrays], outputs=[out], device=device)
     return out
 
@@ -343,8 +363,8 @@ def grid_from_relative_depth(
     eps: float = 1e-6,
     rtol: float = 0.04,
     device: Any = None,
-    out: tuple[wp.array, wp.array, wp.array] | None = None,
-) -> tuple[wp.array, wp.array, wp.array]:
+    out: tuple[wp.array, wp.array] | None = None,
+) -> tuple[wp.array, wp.array]:
     """``perturb_depth`` → ``project_grid_vertices`` → ``cull_depth_edges`` in one launch, with the
     same results bit for bit: B views' meshes from one relative depth map.
 
@@ -353,10 +373,11 @@ def grid_from_relative_depth(
         alpha, beta: (B,) float32 disparity scale and shift per view (``perturb_depth``).
         K0, K1: (B, 3, 3) float32 intrinsics of views 0 and 1; T_0to1: (B, 4, 4) float32 poses.
         eps: ε of eq. 1; rtol: the depth-edge threshold of ``cull_depth_edges``.
-        out: optional (depth0, screen, cell_keep) to write into.
+        out: optional (vertices, cell_keep) to write into.
 
     Returns:
-        (depth0 (B, H, W) float32, screen (B, H, W) wp.vec3, cell_keep (B, H-1, W-1) uint8).
+        (vertices (B, H, W) wp.vec4 (u, v, 1/z1, z0) as ``project_grid_vertices`` gives them, the
+        perturbed depth z0 of view 0 in their last component; cell_keep (B, H-1, W-1) uint8).
     """
     if not rtol > 0:
         raise InvalidValueError("rtol", f"must be a positive number, got {rtol!r}")
@@ -379,16 +400,15 @@ def grid_from_relative_depth(
     if d.shape[0] not in (1, n_views):
         raise ShapeError("depth_rel", f"batch 1 or B={n_views}", tuple(d.shape))
     shape = (n_views, d.shape[1], d.shape[2])
-    depth0, screen, cells = out if out is not None else (None, None, None)
-    depth0 = output(depth0, "out[0]", shape, wp.float32, device)
-    screen = output(screen, "out[1]", shape, wp.vec3, device)
-    cells = output(cells, "out[2]", (n_views, shape[1] - 1, shape[2] - 1), wp.uint8, device)
+    vertices, cells = out if out is not None else (None, None)
+    vertices = output(vertices, "out[0]", shape, wp.vec4, device)
+    cells = output(cells, "out[1]", (n_views, shape[1] - 1, shape[2] - 1), wp.uint8, device)
     alpha_w, beta_w, k0, t01, k1 = arrays
     wp.launch(
         grid_from_relative_depth_kernel,
         dim=flat_launch_size("depth_rel", shape),
         inputs=[d.flatten(), grid_index(shape[1], shape[2]), int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w, float(eps), k0, t01, k1, float(rtol)],
-        outputs=[depth0.flatten(), screen.flatten(), cells.flatten()],
+        outputs=[vertices.flatten(), cells.flatten()],
         device=device,
     )
-    return depth0, screen, cells
+    return vertices, cells

@@ -29,6 +29,11 @@ and those threads test only the rows' spans. (A schedule that counted every cell
 laid them out by a prefix sum and tested them in equal chunks per thread in a second launch was
 slower on an H200, 2026-12-15: docs/PERFORMANCE.md.)
 
+The mesh's vertices come as ``project_grid_vertices`` makes them, one ``wp.vec4`` (u, v, 1/z1,
+z0) each: the corners of a triangle are three aligned 128-bit loads, and no kernel divides by a
+corner's depth (a triangle's depth plane, its perspective-correct weights and the near-plane test
+all work on the inverse depths).
+
 The kernels take flat arrays (a (B, H, W) grid as B·H·W elements, with H and W as arguments):
 Warp indexes a 3-D array with a negative-index wrap and a 64-bit stride product per dimension,
 which made integer arithmetic most of these kernels' instructions; one int32 flat index serves
@@ -120,8 +125,8 @@ def is_boundary_cell(cell_keep: wp.array(dtype=wp.uint8), height: int, width: in
 
 
 @wp.func
-def screen_barycentrics(a: wp.vec3, b: wp.vec3, c: wp.vec3, px: float, py: float) -> wp.vec3:
-    """Screen-space barycentrics of (px, py) in the triangle with screen corners a, b, c (x, y used).
+def screen_barycentrics(a: wp.vec4, b: wp.vec4, c: wp.vec4, px: float, py: float) -> wp.vec3:
+    """Screen-space barycentrics of (px, py) in the triangle with corners a, b, c (their u, v used).
     Computed relative to corner a, to keep float32 differences small. Zero area gives non-finite."""
     e1x = b[0] - a[0]
     e1y = b[1] - a[1]
@@ -136,9 +141,10 @@ def screen_barycentrics(a: wp.vec3, b: wp.vec3, c: wp.vec3, px: float, py: float
 
 
 @wp.func
-def perspective_weights(bary: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
-    """bary_i / z_i: perspective-correct (3D) barycentrics up to their sum, which is 1 / depth."""
-    return wp.vec3(bary[0] / a[2], bary[1] / b[2], bary[2] / c[2])
+def perspective_weights(bary: wp.vec3, a: wp.vec4, b: wp.vec4, c: wp.vec4) -> wp.vec3:
+    """bary_i / z_i (by the corners' inverse depths): perspective-correct (3D) barycentrics up to
+    their sum, which is 1 / depth."""
+    return wp.vec3(bary[0] * a[2], bary[1] * b[2], bary[2] * c[2])
 
 
 @wp.func
@@ -148,17 +154,17 @@ def snap(v: float) -> int:
 
 
 @wp.func
-def inverse_depth_plane(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
-    """1/z over the screen triangle a, b, c (u, v, z) is affine in (u, v): (1/z at a, ∂/∂u, ∂/∂v),
-    so a pixel's depth costs two multiply-adds and one division (``plane_depth``)."""
+def inverse_depth_plane(a: wp.vec4, b: wp.vec4, c: wp.vec4) -> wp.vec3:
+    """1/z over the screen triangle a, b, c (u, v, 1/z, ·) is affine in (u, v): (1/z at a, ∂/∂u,
+    ∂/∂v), so a pixel's depth costs two multiply-adds and one division (``plane_depth``)."""
     e1x = b[0] - a[0]
     e1y = b[1] - a[1]
     e2x = c[0] - a[0]
     e2y = c[1] - a[1]
     inv_area = 1.0 / (e1x * e2y - e1y * e2x)
-    iza = 1.0 / a[2]
-    dzb = 1.0 / b[2] - iza
-    dzc = 1.0 / c[2] - iza
+    iza = a[2]
+    dzb = b[2] - iza
+    dzc = c[2] - iza
     return wp.vec3(iza, (e2y * dzb - e1y * dzc) * inv_area, (e1x * dzc - e2x * dzb) * inv_area)
 
 
@@ -208,12 +214,19 @@ def edge_slope(ax: wp.int64, ay: wp.int64, bx: wp.int64, by: wp.int64) -> wp.flo
 
 
 @wp.func
+def in_front(vertex: wp.vec4, inv_near: float) -> bool:
+    """Whether a vertex lies at or beyond the near plane: 0 < 1/z ≤ 1/near (0 marks one behind
+    the camera, and a NaN fails too)."""
+    return vertex[2] > 0.0 and vertex[2] <= inv_near
+
+
+@wp.func
 def setup_grid_triangle(
-    a: wp.vec3,
-    b: wp.vec3,
-    c: wp.vec3,
+    a: wp.vec4,
+    b: wp.vec4,
+    c: wp.vec4,
     cell_keep: wp.array(dtype=wp.uint8),
-    near: float,
+    inv_near: float,
     height: int,
     width: int,
     height1: int,
@@ -223,14 +236,14 @@ def setup_grid_triangle(
     j: int,
     k: int,
 ) -> TriangleSetup:
-    """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, z in view 1) are
-    given; ``valid`` is 0 when it reaches the near plane, lies beyond the guard band, has zero
+    """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, 1/z, z0) are given;
+    ``valid`` is 0 when a corner is nearer than the near plane (1/z > ``inv_near``) or behind, lies beyond the guard band, has zero
     snapped area or misses view 1. ``height`` × ``width`` is the grid's (view 0's) size and
     ``cell_keep`` its flat cell mask."""
     t = TriangleSetup()
     t.valid = 0
-    if a[2] < near or b[2] < near or c[2] < near:
-        return t  # behind (or on) the near plane: the whole triangle is rejected, not clipped
+    if not (in_front(a, inv_near) and in_front(b, inv_near) and in_front(c, inv_near)):
+        return t  # the whole triangle is rejected, not clipped
     lim = GUARD_PX
     if not (wp.abs(a[0]) < lim and wp.abs(a[1]) < lim and wp.abs(b[0]) < lim and wp.abs(b[1]) < lim and wp.abs(c[0]) < lim and wp.abs(c[1]) < lim):
         return t
@@ -275,9 +288,9 @@ def setup_grid_triangle(
 
 @wp.func
 def load_grid_triangle(
-    screen: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec4),
     cell_keep: wp.array(dtype=wp.uint8),
-    near: float,
+    inv_near: float,
     height: int,
     width: int,
     height1: int,
@@ -288,17 +301,17 @@ def load_grid_triangle(
     k: int,
 ) -> TriangleSetup:
     """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from the flat
-    (B·H·W) ``screen``; ``valid`` is 0 as well when the cell is culled."""
+    (B·H·W) ``vertices``; ``valid`` is 0 as well when the cell is culled."""
     if cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)] == wp.uint8(0):
         t = TriangleSetup()
         t.valid = 0
         return t
     rows = grid_triangle_rows(i, k)
     cols = grid_triangle_cols(j, k)
-    a = screen[flat_grid_index(view, rows[0], cols[0], height, width)]
-    b = screen[flat_grid_index(view, rows[1], cols[1], height, width)]
-    c = screen[flat_grid_index(view, rows[2], cols[2], height, width)]
-    return setup_grid_triangle(a, b, c, cell_keep, near, height, width, height1, width1, view, i, j, k)
+    a = vertices[flat_grid_index(view, rows[0], cols[0], height, width)]
+    b = vertices[flat_grid_index(view, rows[1], cols[1], height, width)]
+    c = vertices[flat_grid_index(view, rows[2], cols[2], height, width)]
+    return setup_grid_triangle(a, b, c, cell_keep, inv_near, height, width, height1, width1, view, i, j, k)
 
 
 @wp.func
@@ -739,13 +752,13 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
     """The drawing kernel (a factory, for register-capped variants in modules of their own)."""
 
     def rasterize_triangles_kernel(
-        screen: wp.array(dtype=wp.vec3),
+        vertices: wp.array(dtype=wp.vec4),
         cell_keep: wp.array(dtype=wp.uint8),
         cells: GridIndex,
         n_views: int,
         height1: int,
         width1: int,
-        near: float,
+        inv_near: float,
         count_hits: int,
         direct_pixels: int,
         large_pixels: int,
@@ -773,7 +786,7 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         n = int(0)
         p = PixelSetup()
         if view < n_views:
-            t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, view, vij[1], vij[2], k)
+            t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, view, vij[1], vij[2], k)
             if t.valid != 0:
                 if is_pixel_pass_triangle(t, large_pixels):
                     n = int(box_pixels(t))
@@ -791,12 +804,12 @@ rasterize_triangles_kernel = _rasterize_triangles()
 
 @wp.kernel
 def rasterize_large_kernel(
-    screen: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec4),
     cell_keep: wp.array(dtype=wp.uint8),
     cells: GridIndex,
     height1: int,
     width1: int,
-    near: float,
+    inv_near: float,
     count_hits: int,
     large: wp.array(dtype=wp.vec4i),
     large_count: wp.array(dtype=wp.int32),
@@ -819,7 +832,7 @@ def rasterize_large_kernel(
     slot = group
     while slot < n_queued:
         e = large[slot]
-        t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, e[0], e[1], e[2], e[3])
+        t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, e[0], e[1], e[2], e[3])
         if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
             draw_triangle_rows(t, e[0] * height1 * width1, width1, t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
         slot += n_groups
@@ -827,12 +840,12 @@ def rasterize_large_kernel(
 
 @wp.kernel
 def rasterize_overflow_kernel(
-    screen: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec4),
     cell_keep: wp.array(dtype=wp.uint8),
     cells: GridIndex,
     height1: int,
     width1: int,
-    near: float,
+    inv_near: float,
     count_hits: int,
     large_pixels: int,
     large_count: wp.array(dtype=wp.int32),
@@ -853,7 +866,7 @@ def rasterize_overflow_kernel(
     for cell in range(wp.tid(), cell_keep.shape[0], n_threads):
         vij = unravel_grid_index(cells, cell)
         for k in range(2):
-            t = load_grid_triangle(screen, cell_keep, near, height, width, height1, width1, vij[0], vij[1], vij[2], k)
+            t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], k)
             if t.valid != 0 and not is_pixel_pass_triangle(t, large_pixels):
                 draw_triangle_rows(t, vij[0] * height1 * width1, width1, t.y0, 1, count_hits, out_keys, out_hits)
 
@@ -871,8 +884,7 @@ def decode_triangle(key: wp.uint64, cells: GridIndex) -> wp.vec3i:
 @wp.kernel
 def resolve_pixels_kernel(
     keys: wp.array(dtype=wp.uint64),
-    screen: wp.array(dtype=wp.vec3),
-    depth0: wp.array(dtype=float),
+    vertices: wp.array(dtype=wp.vec4),
     attributes: wp.array(dtype=float),
     cells: GridIndex,
     target: GridIndex,
@@ -884,7 +896,7 @@ def resolve_pixels_kernel(
     out_attributes: wp.array(dtype=float),
 ):
     # one thread per pixel of view 1 (``target``: B, H1, W1), on flat arrays: keys and the
-    # outputs B·H1·W1 (·C), screen and depth0 B·H·W (``cells``: B, H−1, W−1), attributes (1 or
+    # outputs B·H1·W1 (·C), vertices B·H·W (``cells``: B, H−1, W−1), attributes (1 or
     # B)·H·W·C (an index into a 3-D array costs three wraps and three 64-bit stride products per
     # access; one flat index serves every array of its grid)
     pixel = wp.tid()
@@ -914,15 +926,15 @@ def resolve_pixels_kernel(
     va = flat_grid_index(view, ra, ca, height, width)
     vb = flat_grid_index(view, rb, cb, height, width)
     vc = flat_grid_index(view, rc, cc, height, width)
-    a = screen[va]
-    b = screen[vb]
-    c = screen[vc]
+    a = vertices[va]
+    b = vertices[vb]
+    c = vertices[vc]
     w = perspective_weights(screen_barycentrics(a, b, c, float(x), float(y)), a, b, c)
     # Source-image-plane barycentrics: the surface point projects into view 0 at Σ μ_i q_i with
     # μ_i ∝ w_i · z0_i, so attributes are interpolated linearly in the source image, where they live.
-    ma = w[0] * depth0[va]
-    mb = w[1] * depth0[vb]
-    mc = w[2] * depth0[vc]
+    ma = w[0] * a[3]
+    mb = w[1] * b[3]
+    mc = w[2] * c[3]
     inv_m = 1.0 / (ma + mb + mc)
     ma = ma * inv_m
     mb = mb * inv_m
@@ -944,14 +956,13 @@ def resolve_pixels_kernel(
 @wp.kernel
 def resolve_source_visibility_kernel(
     keys: wp.array(dtype=wp.uint64),
-    screen: wp.array(dtype=wp.vec3),
-    depth0: wp.array(dtype=float),
+    vertices: wp.array(dtype=wp.vec4),
     cell_keep: wp.array(dtype=wp.uint8),
     source: GridIndex,
     cells: GridIndex,
     height1: int,
     width1: int,
-    near: float,
+    inv_near: float,
     rtol: float,
     out_corr: wp.array(dtype=wp.vec2),
     out_visible: wp.array(dtype=wp.uint8),
@@ -964,9 +975,9 @@ def resolve_source_visibility_kernel(
     x = vyx[2]
     height = source.rows
     width = source.cols
-    s = screen[vertex]
+    s = vertices[vertex]
     out_visible[vertex] = wp.uint8(0)
-    if depth0[vertex] <= 0.0 or s[2] < near:
+    if s[3] <= 0.0 or not in_front(s, inv_near):
         out_corr[vertex] = wp.vec2(wp.nan, wp.nan)
         return
     out_corr[vertex] = wp.vec2(s[0], s[1])
@@ -989,13 +1000,14 @@ def resolve_source_visibility_kernel(
     ijk = decode_triangle(key, cells)
     rows = grid_triangle_rows(ijk[0], ijk[2])
     cols = grid_triangle_cols(ijk[1], ijk[2])
-    a = screen[flat_grid_index(view, rows[0], cols[0], height, width)]
-    b = screen[flat_grid_index(view, rows[1], cols[1], height, width)]
-    c = screen[flat_grid_index(view, rows[2], cols[2], height, width)]
-    # depth of the winning surface at the vertex's exact position, against the vertex's own depth
+    a = vertices[flat_grid_index(view, rows[0], cols[0], height, width)]
+    b = vertices[flat_grid_index(view, rows[1], cols[1], height, width)]
+    c = vertices[flat_grid_index(view, rows[2], cols[2], height, width)]
+    # depth of the winning surface at the vertex's exact position against the vertex's own depth,
+    # |z_s − z| ≤ rtol·z, as inverse depths: |1/z − 1/z_s| ≤ rtol·(1/z_s) (the same condition)
     w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
-    z_surface = 1.0 / (w[0] + w[1] + w[2])
-    if wp.abs(z_surface - s[2]) <= rtol * s[2]:
+    inv_z_surface = w[0] + w[1] + w[2]
+    if wp.abs(s[2] - inv_z_surface) <= rtol * inv_z_surface:
         out_visible[vertex] = wp.uint8(1)
 
 
@@ -1003,12 +1015,24 @@ def resolve_source_visibility_kernel(
 # Launch functions
 
 
-def _screen_and_mask(screen: Any, cell_keep: Any, device, sizes: dict) -> tuple[wp.array, wp.array]:
-    s = to_warp(screen, "screen", wp.vec3, device)
-    check_shape("screen", s, ("B", "H", "W"), sizes)
+def _vertices(vertices: Any, device, sizes: dict) -> wp.array:
+    v = to_warp(vertices, "vertices", wp.vec4, device)
+    check_shape("vertices", v, ("B", "H", "W"), sizes)
+    return v
+
+
+def _vertices_and_mask(vertices: Any, cell_keep: Any, device, sizes: dict) -> tuple[wp.array, wp.array]:
+    v = _vertices(vertices, device, sizes)
     m = to_warp(cell_keep, "cell_keep", wp.uint8, device)
     check_shape("cell_keep", m, ("B", sizes["H"] - 1, sizes["W"] - 1), sizes)
-    return s, m
+    return v, m
+
+
+def _inverse_near(near: float) -> float:
+    """1/near, as the kernels test corners against it (``in_front``)."""
+    if not near > 0:
+        raise InvalidValueError("near", f"must be a positive number, got {near!r}")
+    return float(np.float32(1.0) / np.float32(near))
 
 
 @dataclass
@@ -1072,7 +1096,7 @@ OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the 
 def make_raster_workspace(
     shape: tuple[int, int, int], *, large_capacity: int = DEFAULT_QUEUE_CAPACITY, device: Any = None
 ) -> RasterWorkspace:
-    """A workspace for grids of ``shape`` (B, H, W) (the ``screen`` of ``rasterize_grid``), queueing
+    """A workspace for grids of ``shape`` (B, H, W) (the ``vertices`` of ``rasterize_grid``), queueing
     up to ``large_capacity`` large triangles per call (0: none; the overflow launch draws them)."""
     if large_capacity < 0:
         raise InvalidValueError("large_capacity", f"must be ≥ 0, got {large_capacity!r}")
@@ -1088,7 +1112,7 @@ def make_raster_workspace(
 
 
 def rasterize_grid(
-    screen: Any,
+    vertices: Any,
     cell_keep: Any,
     *,
     size1: tuple[int, int],
@@ -1114,10 +1138,11 @@ def rasterize_grid(
     every pass computes alike), bit for bit.
 
     Args:
-        screen: (B, H, W) wp.vec3 (u, v, z) of every view-0 pixel in view 1 (``project_grid_vertices``).
+        vertices: (B, H, W) wp.vec4 (u, v, 1/z1, z0) of every view-0 pixel (``project_grid_vertices``).
         cell_keep: (B, H-1, W-1) uint8, 1 = cell drawn (``cull_depth_edges``).
         size1: (H1, W1) of view 1; pixel centres of view 1 are sampled at integer (x, y).
-        near: triangles with any corner at z < near are rejected.
+        near: triangles with a corner nearer than the near plane z = near (1/z > 1/near, in
+            float32) or behind camera 1 are rejected.
         direct_pixels: how many of its box pixels each lane tests itself before the warp pools the
             rest (0: all pooled). Default ``DIRECT_PIXELS`` on CUDA, where most boxes hold one
             pixel, and ``large_pixels`` on the CPU, which gains nothing from the pool (a CPU warp
@@ -1140,11 +1165,10 @@ def rasterize_grid(
         reset and receives the number of triangles covering each pixel centre (a diagnostic of
         the fill rule: 1 everywhere inside one unoccluded surface).
     """
-    if not near > 0:
-        raise InvalidValueError("near", f"must be a positive number, got {near!r}")
+    inv_near = _inverse_near(near)
     if not isinstance(large_pixels, (int, np.integer)) or large_pixels < 1:
         raise InvalidValueError("large_pixels", f"must be a positive integer, got {large_pixels!r}")
-    device = same_device({"screen": screen}, device)
+    device = same_device({"vertices": vertices}, device)
     if direct_pixels is None:
         direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
@@ -1152,12 +1176,12 @@ def rasterize_grid(
     if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
         raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
     sizes: dict[str, int] = {}
-    s, m = _screen_and_mask(screen, cell_keep, device, sizes)
+    s, m = _vertices_and_mask(vertices, cell_keep, device, sizes)
     h1, w1 = (int(v) for v in size1)
     if h1 < 1 or w1 < 1:
         raise ShapeError("size1", "(H1, W1) with H1, W1 ≥ 1", size1)
     if sizes["H"] * sizes["W"] > 2**31 // 2:
-        raise ShapeError("screen", "at most 2^30 pixels per view (triangle ids are 32-bit)", tuple(s.shape))
+        raise ShapeError("vertices", "at most 2^30 pixels per view (triangle ids are 32-bit)", tuple(s.shape))
     out = output(out, "out", (sizes["B"], h1, w1), wp.uint64, device)
     out.fill_(EMPTY_KEY)
     if out_hits is None:
@@ -1177,7 +1201,7 @@ def rasterize_grid(
     kernel = _drawing_kernel(_register_cap(device, max_registers))
     b, h, w = (int(v) for v in s.shape)
     flat_launch_size("out", tuple(out.shape))  # the kernels index keys in int32
-    flat_launch_size("screen", tuple(s.shape))
+    flat_launch_size("vertices", tuple(s.shape))
     grid = [s.flatten(), m.flatten(), grid_index(h - 1, w - 1)]
     keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
     # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
@@ -1186,7 +1210,7 @@ def rasterize_grid(
     wp.launch(
         kernel,
         dim=threads,
-        inputs=[*grid, b, h1, w1, float(near), count_hits, int(direct_pixels), int(large_pixels)],
+        inputs=[*grid, b, h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
         outputs=[ws.large, ws.large_count, *keys_and_hits],
         device=device,
     )
@@ -1195,7 +1219,7 @@ def rasterize_grid(
     wp.launch(
         rasterize_overflow_kernel,
         dim=overflow_threads,
-        inputs=[*grid, h1, w1, float(near), count_hits, int(large_pixels), ws.large_count, capacity, overflow_threads],
+        inputs=[*grid, h1, w1, inv_near, count_hits, int(large_pixels), ws.large_count, capacity, overflow_threads],
         outputs=keys_and_hits,
         device=device,
     )
@@ -1204,7 +1228,7 @@ def rasterize_grid(
         wp.launch(
             rasterize_large_kernel,
             dim=(groups, lanes),
-            inputs=[*grid, h1, w1, float(near), count_hits, ws.large, ws.large_count, groups, lanes],
+            inputs=[*grid, h1, w1, inv_near, count_hits, ws.large, ws.large_count, groups, lanes],
             outputs=keys_and_hits,
             device=device,
         )
@@ -1227,16 +1251,13 @@ class ResolvedPixels:
     attributes: wp.array
 
 
-def resolve_pixels(
-    keys: Any, screen: Any, depth0: Any, attributes: Any = None, *, device: Any = None, out: ResolvedPixels | None = None
-) -> ResolvedPixels:
+def resolve_pixels(keys: Any, vertices: Any, attributes: Any = None, *, device: Any = None, out: ResolvedPixels | None = None) -> ResolvedPixels:
     """For every pixel of view 1, recompute the winning triangle's perspective-correct barycentrics
     and interpolate depth, source-pixel coordinates and any number of attribute channels.
 
     Args:
         keys: (B, H1, W1) uint64 from ``rasterize_grid``.
-        screen: (B, H, W) wp.vec3 (u, v, z) of the mesh vertices in view 1.
-        depth0: (B, H, W) float32 z-depth of the vertices in view 0.
+        vertices: (B, H, W) wp.vec4 (u, v, 1/z1, z0) of the mesh vertices (``project_grid_vertices``).
         attributes: None, or (H, W, C) / (1, H, W, C) / (B, H, W, C) float32 per-vertex attributes
             (e.g. the source image); one map is shared by all views. They are interpolated linearly
             in the source image plane (where a source image is piecewise linear), i.e. with the
@@ -1245,14 +1266,11 @@ def resolve_pixels(
     Returns:
         ResolvedPixels.
     """
-    device = same_device({"keys": keys, "screen": screen}, device)
+    device = same_device({"keys": keys, "vertices": vertices}, device)
     sizes: dict[str, int] = {}
     k = to_warp(keys, "keys", wp.uint64, device)
     check_shape("keys", k, ("B", "H1", "W1"), sizes)
-    s = to_warp(screen, "screen", wp.vec3, device)
-    check_shape("screen", s, ("B", "H", "W"), sizes)
-    d0 = to_warp(depth0, "depth0", wp.float32, device)
-    check_shape("depth0", d0, ("B", "H", "W"), sizes)
+    s = _vertices(vertices, device, sizes)
     if attributes is None:
         attr = None  # a null array: never read with n_channels = 0
         n_channels = 0
@@ -1278,14 +1296,14 @@ def resolve_pixels(
         output(out.attributes, "out.attributes", (b, h1, w1, n_channels), wp.float32, device)
     shared = int(attr is not None and attr.shape[0] == 1 and b > 1)
     flat_launch_size("out.attributes", (b, h1, w1, max(n_channels, 1)))  # int32 flat indices
-    flat_launch_size("screen", tuple(s.shape))
+    flat_launch_size("vertices", tuple(s.shape))
     if attr is not None:
         flat_launch_size("attributes", tuple(attr.shape))
     flat = [a if a is None else a.flatten() for a in (out.valid, out.depth, out.corr, out.attributes)]
     wp.launch(
         resolve_pixels_kernel,
         dim=b * h1 * w1,
-        inputs=[k.flatten(), s.flatten(), d0.flatten(), None if attr is None else attr.flatten(), grid_index(sizes["H"] - 1, sizes["W"] - 1),
+        inputs=[k.flatten(), s.flatten(), None if attr is None else attr.flatten(), grid_index(sizes["H"] - 1, sizes["W"] - 1),
                 grid_index(h1, w1), shared, n_channels],
         outputs=flat,
         device=device,
@@ -1295,8 +1313,7 @@ def resolve_pixels(
 
 def resolve_source_visibility(
     keys: Any,
-    screen: Any,
-    depth0: Any,
+    vertices: Any,
     cell_keep: Any,
     *,
     near: float = 1e-3,
@@ -1312,31 +1329,29 @@ def resolve_source_visibility(
 
     Args:
         keys: (B, H1, W1) uint64 from ``rasterize_grid``.
-        screen: (B, H, W) wp.vec3 (u, v, z) of the vertices in view 1.
-        depth0: (B, H, W) float32 z-depth of view 0.
+        vertices: (B, H, W) wp.vec4 (u, v, 1/z1, z0) of the mesh vertices (``project_grid_vertices``).
         cell_keep: (B, H-1, W-1) uint8 drawn cells.
 
     Returns:
-        corr0to1: (B, H, W) wp.vec2 (u, v) in view 1, NaN where depth0 = 0 or z1 < near (may lie
+        corr0to1: (B, H, W) wp.vec2 (u, v) in view 1, NaN where z0 = 0 or z1 < near (may lie
         outside view 1); visible0: (B, H, W) uint8, 1 = visible in view 1.
     """
-    device = same_device({"keys": keys, "screen": screen}, device)
+    inv_near = _inverse_near(near)
+    device = same_device({"keys": keys, "vertices": vertices}, device)
     sizes: dict[str, int] = {}
     k = to_warp(keys, "keys", wp.uint64, device)
     check_shape("keys", k, ("B", "H1", "W1"), sizes)
-    s, m = _screen_and_mask(screen, cell_keep, device, sizes)
-    d0 = to_warp(depth0, "depth0", wp.float32, device)
-    check_shape("depth0", d0, ("B", "H", "W"), sizes)
+    s, m = _vertices_and_mask(vertices, cell_keep, device, sizes)
     shape = (sizes["B"], sizes["H"], sizes["W"])
     corr = output(None if out is None else out[0], "out[0]", shape, wp.vec2, device)
     visible = output(None if out is None else out[1], "out[1]", shape, wp.uint8, device)
-    flat_launch_size("screen", shape)  # int32 flat indices
+    flat_launch_size("vertices", shape)  # int32 flat indices
     flat_launch_size("keys", tuple(k.shape))
     wp.launch(
         resolve_source_visibility_kernel,
         dim=int(np.prod(shape)),
-        inputs=[k.flatten(), s.flatten(), d0.flatten(), m.flatten(), grid_index(sizes["H"], sizes["W"]), grid_index(sizes["H"] - 1, sizes["W"] - 1),
-                sizes["H1"], sizes["W1"], float(near), float(rtol)],
+        inputs=[k.flatten(), s.flatten(), m.flatten(), grid_index(sizes["H"], sizes["W"]), grid_index(sizes["H"] - 1, sizes["W"] - 1),
+                sizes["H1"], sizes["W1"], inv_near, float(rtol)],
         outputs=[corr.flatten(), visible.flatten()],
         device=device,
     )

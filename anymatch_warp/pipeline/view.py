@@ -185,11 +185,11 @@ def synthesize_views(
         attributes = np.asarray(image, np.float32)
         depth_in = np.asarray(depth0, np.float32)
 
-    screen = geometry.project_grid_vertices(depth_in, k0.astype(np.float32), pose.astype(np.float32), k1.astype(np.float32), device=dev)
+    vertices = geometry.project_grid_vertices(depth_in, k0.astype(np.float32), pose.astype(np.float32), k1.astype(np.float32), device=dev)
     cells = geometry.cull_depth_edges(depth_in, rtol=edge_rtol, device=dev)
-    keys = raster.rasterize_grid(screen, cells, size1=(h1, w1), near=near, device=dev)
-    pixels = raster.resolve_pixels(keys, screen, depth_in, attributes, device=dev)
-    corr0to1, visible0 = raster.resolve_source_visibility(keys, screen, depth_in, cells, near=near, rtol=visibility_rtol, device=dev)
+    keys = raster.rasterize_grid(vertices, cells, size1=(h1, w1), near=near, device=dev)
+    pixels = raster.resolve_pixels(keys, vertices, attributes, device=dev)
+    corr0to1, visible0 = raster.resolve_source_visibility(keys, vertices, cells, near=near, rtol=visibility_rtol, device=dev)
     return _collect(pixels, corr0to1, visible0, depth_in, is_uint8, as_torch)
 
 
