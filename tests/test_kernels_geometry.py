@@ -223,9 +223,11 @@ def test_pixel_pass_at_its_int32_limit_matches_brute_force_reference(device, rng
     np.testing.assert_array_equal(runs[1], runs[0])
 
 
-def test_resolve_matches_reference(device, rng):
+@pytest.mark.parametrize("n_channels", [4, 9])
+def test_resolve_matches_reference(device, rng, n_channels):
+    """Nine channels take three rounds of the kernel's four-channel gathers, the last one short."""
     depth, K0, K1, T, size1 = _random_scene(rng)
-    attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], 4)).astype(np.float32)
+    attributes = rng.uniform(0, 255, (depth.shape[1], depth.shape[2], n_channels)).astype(np.float32)
     vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
     cells = geometry.cull_depth_edges(depth, device=device)
     keys = raster.rasterize_grid(vertices, cells, size1=size1, device=device)

@@ -301,16 +301,19 @@ def load_grid_triangle(
     k: int,
 ) -> TriangleSetup:
     """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from the flat
-    (B·H·W) ``vertices``; ``valid`` is 0 as well when the cell is culled."""
-    if cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)] == wp.uint8(0):
-        t = TriangleSetup()
-        t.valid = 0
-        return t
+    (B·H·W) ``vertices``; ``valid`` is 0 as well when the cell is culled. The corners are
+    loaded with the cell's flag, not after it: one round of memory latency, not two (nearly
+    every cell of a photograph's mesh is drawn)."""
+    keep = cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)]
     rows = grid_triangle_rows(i, k)
     cols = grid_triangle_cols(j, k)
     a = vertices[flat_grid_index(view, rows[0], cols[0], height, width)]
     b = vertices[flat_grid_index(view, rows[1], cols[1], height, width)]
     c = vertices[flat_grid_index(view, rows[2], cols[2], height, width)]
+    if keep == wp.uint8(0):
+        t = TriangleSetup()
+        t.valid = 0
+        return t
     return setup_grid_triangle(a, b, c, cell_keep, inv_near, height, width, height1, width1, view, i, j, k)
 
 
@@ -881,6 +884,16 @@ def decode_triangle(key: wp.uint64, cells: GridIndex) -> wp.vec3i:
     return wp.vec3i(i, cell - i * cells.cols, tri & 1)
 
 
+@wp.func
+def gather_channels(values: wp.array(dtype=float), first: int, count: int) -> wp.vec4:
+    """values[first], … values[first + min(count, 4) − 1] (the rest 0)."""
+    out = wp.vec4()
+    for q in range(4):
+        if q < count:
+            out[q] = values[first + q]
+    return out
+
+
 @wp.kernel
 def resolve_pixels_kernel(
     keys: wp.array(dtype=wp.uint64),
@@ -929,6 +942,16 @@ def resolve_pixels_kernel(
     a = vertices[va]
     b = vertices[vb]
     c = vertices[vc]
+    # The corners' first four attribute channels are gathered with the corners, before any
+    # store: the compiler must assume a store may alias a later load, so loads placed after one
+    # wait for the loads it depends on (a round of memory latency each).
+    shift = view * height * width * attributes_shared  # a shared map is view 0's
+    aa = (va - shift) * n_channels
+    ab = (vb - shift) * n_channels
+    ac = (vc - shift) * n_channels
+    ta = gather_channels(attributes, aa, n_channels)
+    tb = gather_channels(attributes, ab, n_channels)
+    tc = gather_channels(attributes, ac, n_channels)
     w = perspective_weights(screen_barycentrics(a, b, c, float(x), float(y)), a, b, c)
     # Source-image-plane barycentrics: the surface point projects into view 0 at Σ μ_i q_i with
     # μ_i ∝ w_i · z0_i, so attributes are interpolated linearly in the source image, where they live.
@@ -939,18 +962,22 @@ def resolve_pixels_kernel(
     ma = ma * inv_m
     mb = mb * inv_m
     mc = mc * inv_m
+    first = pixel * n_channels
+    ch = int(0)
+    while ch < n_channels:  # four channels at a time
+        for q in range(4):
+            if ch + q < n_channels:
+                out_attributes[first + ch + q] = ma * ta[q] + mb * tb[q] + mc * tc[q]
+        ch += 4
+        if ch < n_channels:
+            ta = gather_channels(attributes, aa + ch, n_channels - ch)
+            tb = gather_channels(attributes, ab + ch, n_channels - ch)
+            tc = gather_channels(attributes, ac + ch, n_channels - ch)
     out_valid[pixel] = wp.uint8(1)
     out_depth[pixel] = 1.0 / (w[0] + w[1] + w[2])
     out_corr[pixel] = wp.vec2(
         float(ca) + mb * float(cb - ca) + mc * float(cc - ca), float(ra) + mb * float(rb - ra) + mc * float(rc - ra)
     )
-    shift = view * height * width * attributes_shared  # a shared map is view 0's
-    aa = (va - shift) * n_channels
-    ab = (vb - shift) * n_channels
-    ac = (vc - shift) * n_channels
-    first = pixel * n_channels
-    for ch in range(n_channels):
-        out_attributes[first + ch] = ma * attributes[aa + ch] + mb * attributes[ab + ch] + mc * attributes[ac + ch]
 
 
 @wp.kernel
@@ -975,14 +1002,10 @@ def resolve_source_visibility_kernel(
     x = vyx[2]
     height = source.rows
     width = source.cols
-    s = vertices[vertex]
-    out_visible[vertex] = wp.uint8(0)
-    if s[3] <= 0.0 or not in_front(s, inv_near):
-        out_corr[vertex] = wp.vec2(wp.nan, wp.nan)
-        return
-    out_corr[vertex] = wp.vec2(s[0], s[1])
-    # the vertex is on the drawn surface only if one of its (up to four) cells is drawn
-    drawn = int(0)
+    # every store comes last, and the cell flags (whose addresses need no load) go out with the
+    # vertex: a store may alias a later load for all the compiler knows, so a load placed after
+    # one waits for what the store needed (a round of memory latency each)
+    drawn = int(0)  # the vertex is on the drawn surface only if one of its (up to four) cells is drawn
     cell = flat_grid_index(view, y, x, height - 1, width - 1)  # the cell at its lower right (if any)
     if y > 0 and x > 0:
         drawn += int(cell_keep[cell - width])  # upper left: (y − 1, x − 1)
@@ -992,23 +1015,29 @@ def resolve_source_visibility_kernel(
         drawn += int(cell_keep[cell - 1])
     if y < height - 1 and x < width - 1:
         drawn += int(cell_keep[cell])
-    if not (drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5):
-        return
-    key = keys[flat_grid_index(view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5)), height1, width1)]  # nearest pixel, ties up
-    if key == _EMPTY:
-        return
-    ijk = decode_triangle(key, cells)
-    rows = grid_triangle_rows(ijk[0], ijk[2])
-    cols = grid_triangle_cols(ijk[1], ijk[2])
-    a = vertices[flat_grid_index(view, rows[0], cols[0], height, width)]
-    b = vertices[flat_grid_index(view, rows[1], cols[1], height, width)]
-    c = vertices[flat_grid_index(view, rows[2], cols[2], height, width)]
-    # depth of the winning surface at the vertex's exact position against the vertex's own depth,
-    # |z_s − z| ≤ rtol·z, as inverse depths: |1/z − 1/z_s| ≤ rtol·(1/z_s) (the same condition)
-    w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
-    inv_z_surface = w[0] + w[1] + w[2]
-    if wp.abs(s[2] - inv_z_surface) <= rtol * inv_z_surface:
-        out_visible[vertex] = wp.uint8(1)
+    s = vertices[vertex]
+    seen = s[3] > 0.0 and in_front(s, inv_near)
+    visible = wp.uint8(0)
+    if seen and drawn > 0 and s[0] >= -0.5 and s[0] < float(width1) - 0.5 and s[1] >= -0.5 and s[1] < float(height1) - 0.5:
+        key = keys[flat_grid_index(view, int(wp.floor(s[1] + 0.5)), int(wp.floor(s[0] + 0.5)), height1, width1)]  # nearest pixel, ties up
+        if key != _EMPTY:
+            ijk = decode_triangle(key, cells)
+            rows = grid_triangle_rows(ijk[0], ijk[2])
+            cols = grid_triangle_cols(ijk[1], ijk[2])
+            a = vertices[flat_grid_index(view, rows[0], cols[0], height, width)]
+            b = vertices[flat_grid_index(view, rows[1], cols[1], height, width)]
+            c = vertices[flat_grid_index(view, rows[2], cols[2], height, width)]
+            # depth of the winning surface at the vertex's exact position against the vertex's own
+            # depth, |z_s − z| ≤ rtol·z, as inverse depths: |1/z − 1/z_s| ≤ rtol·(1/z_s) (the same condition)
+            w = perspective_weights(screen_barycentrics(a, b, c, s[0], s[1]), a, b, c)
+            inv_z_surface = w[0] + w[1] + w[2]
+            if wp.abs(s[2] - inv_z_surface) <= rtol * inv_z_surface:
+                visible = wp.uint8(1)
+    if seen:
+        out_corr[vertex] = wp.vec2(s[0], s[1])
+    else:
+        out_corr[vertex] = wp.vec2(wp.nan, wp.nan)
+    out_visible[vertex] = visible
 
 
 # --------------------------------------------------------------------------------------------
