@@ -95,10 +95,13 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log
   g="python benchmarks/bench_geometry.py"
   geo="$out/geometry.txt"; : > "$geo"
-  timeout 45 $g --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 2>&1 | tee -a "$geo" | tail -3
-  timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel 2>&1 | tee -a "$geo" | tail -33
-  timeout 45 $g --devices cuda:0 --batches 64 --sizes 256 1024 --repeat 20 2>&1 | tee -a "$geo" | tail -5
-  timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 2>&1 | tee -a "$geo" | tail -5
+  # the demo scene's depth (nearly every cell drawn, as with a photograph's) first, then the noisy one
+  timeout 45 $g --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee -a "$geo" | tail -3
+  for depth in scene noisy; do
+    timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --depth $depth 2>&1 | tee -a "$geo" | tail -33
+  done
+  timeout 45 $g --devices cuda:0 --batches 64 --sizes 256 1024 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -5
+  timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -5
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 120 python benchmarks/probe_raster.py 2>&1 | tee "$out/probe.txt" | tail -24
   timeout 100 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -24
   timeout 100 python benchmarks/bench_render.py --images 16 --device cuda:0 --workers 8 2>&1 | tee "$out/render.txt" | tail -14
