@@ -12,6 +12,9 @@
 #   defaults, then under each .device/alt* package, then the probe, the floors, the CPU/CUDA check
 #   and the kernel tests on cuda:0; short-stage and short-rest are its two halves, for two calls on
 #   the same warm machine)
+#   PKG=.device/alt bash benchmarks/gpu_session.sh table   (about three minutes: the results table of one
+#   package, PKG=. by default: the stage at B = 1 … 256, other sizes, a CUDA graph, the CPU/CUDA
+#   check, the floors, the kernel tests and the event images)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -90,6 +93,23 @@ if [ "$what" = short ] || [ "$what" = short-rest ]; then
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee "$out/geometry_check.txt" | tail -3
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
   timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
+fi
+if [ "$what" = table ]; then
+  # the results table of one package (PKG=. or a .device/alt* folder, with its own benchmarks/):
+  # the stage at B = 1 … 256 per launch with the torch splat, other sizes, a CUDA graph, the
+  # CPU/CUDA bit check, the floors, the kernel tests (this package only), then the event images
+  pkg=${PKG:-.}
+  run() { PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} "$@"; }
+  g="python $pkg/benchmarks/bench_geometry.py"
+  geo="$out/geometry_table.txt"; : > "$geo"
+  run timeout 90 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --per-kernel --depth scene 2>&1 | tee -a "$geo" | tail -26
+  run timeout 40 $g --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --no-torch --depth noisy 2>&1 | tee -a "$geo" | tail -2
+  run timeout 45 $g --devices cuda:0 --batches 64 --sizes 256 1024 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -5
+  run timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -5
+  run timeout 60 $g --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee -a "$geo" | tail -3
+  PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-}:$pkg/benchmarks timeout 60 python $pkg/benchmarks/probe_stage.py --views 64 --depth scene 2>&1 | tee "$out/probe_stage.txt" | tail -10
+  [ "$pkg" = . ] && timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
+  run timeout 100 python $pkg/benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -12
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
   # at most 8 files come back from a lease: the geometry runs share one log
