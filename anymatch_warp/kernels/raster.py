@@ -221,25 +221,11 @@ def in_front(vertex: wp.vec4, inv_near: float) -> bool:
 
 
 @wp.func
-def setup_grid_triangle(
-    a: wp.vec4,
-    b: wp.vec4,
-    c: wp.vec4,
-    cell_keep: wp.array(dtype=wp.uint8),
-    inv_near: float,
-    height: int,
-    width: int,
-    height1: int,
-    width1: int,
-    view: int,
-    i: int,
-    j: int,
-    k: int,
-) -> TriangleSetup:
-    """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, 1/z, z0) are given;
-    ``valid`` is 0 when a corner is nearer than the near plane (1/z > ``inv_near``) or behind, lies beyond the guard band, has zero
-    snapped area or misses view 1. ``height`` × ``width`` is the grid's (view 0's) size and
-    ``cell_keep`` its flat cell mask."""
+def frame_grid_triangle(a: wp.vec4, b: wp.vec4, c: wp.vec4, inv_near: float, height1: int, width1: int) -> TriangleSetup:
+    """The first part of ``setup_grid_triangle``: the snapped corners and the pixel box of the
+    triangle with corners a, b, c (u, v, 1/z, z0); ``valid`` is 1 when the box holds a pixel
+    centre of view 1, 0 when it holds none or a corner is nearer than the near plane (1/z >
+    ``inv_near``) or behind, or beyond the guard band."""
     t = TriangleSetup()
     t.valid = 0
     if not (in_front(a, inv_near) and in_front(b, inv_near) and in_front(c, inv_near)):
@@ -262,6 +248,34 @@ def setup_grid_triangle(
     t.y1 = wp.min(height1 - 1, wp.max(wp.max(t.ay, t.by), t.cy) >> SUBPIXEL_BITS)
     if t.x0 > t.x1 or t.y0 > t.y1:
         return t
+    t.valid = 1
+    return t
+
+
+@wp.func
+def setup_grid_triangle(
+    a: wp.vec4,
+    b: wp.vec4,
+    c: wp.vec4,
+    cell_keep: wp.array(dtype=wp.uint8),
+    inv_near: float,
+    height: int,
+    width: int,
+    height1: int,
+    width1: int,
+    view: int,
+    i: int,
+    j: int,
+    k: int,
+) -> TriangleSetup:
+    """Set up triangle k of a drawn cell (i, j) whose corners a, b, c (u, v, 1/z, z0) are given;
+    ``valid`` is 0 when ``frame_grid_triangle`` finds no pixel centre in its box (or rejects it)
+    or its snapped area is zero. ``height`` × ``width`` is the grid's (view 0's) size and
+    ``cell_keep`` its flat cell mask."""
+    t = frame_grid_triangle(a, b, c, inv_near, height1, width1)
+    if t.valid == 0:
+        return t
+    t.valid = 0
     area = edge_function(wp.int64(t.ax), wp.int64(t.ay), wp.int64(t.bx), wp.int64(t.by), wp.int64(t.cx), wp.int64(t.cy))
     if area == wp.int64(0):
         return t
@@ -299,11 +313,12 @@ def load_grid_triangle(
     i: int,
     j: int,
     k: int,
+    frame_only: int,
 ) -> TriangleSetup:
-    """``setup_grid_triangle`` of triangle k of cell (i, j), corners read from the flat
-    (B·H·W) ``vertices``; ``valid`` is 0 as well when the cell is culled. The corners are
-    loaded with the cell's flag, not after it: one round of memory latency, not two (nearly
-    every cell of a photograph's mesh is drawn)."""
+    """``setup_grid_triangle`` of triangle k of cell (i, j) (``frame_grid_triangle`` alone when
+    ``frame_only`` is not 0), corners read from the flat (B·H·W) ``vertices``; ``valid`` is 0
+    as well when the cell is culled. The corners are loaded with the cell's flag, not after it:
+    one round of memory latency, not two (nearly every cell of a photograph's mesh is drawn)."""
     keep = cell_keep[flat_grid_index(view, i, j, height - 1, width - 1)]
     rows = grid_triangle_rows(i, k)
     cols = grid_triangle_cols(j, k)
@@ -314,6 +329,8 @@ def load_grid_triangle(
         t = TriangleSetup()
         t.valid = 0
         return t
+    if frame_only != 0:
+        return frame_grid_triangle(a, b, c, inv_near, height1, width1)
     return setup_grid_triangle(a, b, c, cell_keep, inv_near, height, width, height1, width1, view, i, j, k)
 
 
@@ -656,6 +673,20 @@ def warp_inclusive_sum(x: int) -> int:
 
 
 @wp.func
+def warp_lane_of_item(ends: int, item: int) -> int:
+    """The first lane whose ``ends`` (an inclusive sum over the warp's lanes) exceeds ``item``
+    (the last lane if none does), by binary lifting: item ``item`` of the list that lane 0's
+    items start, lane 1's continue, … belongs to it. Every lane must call it."""
+    owner = int(0)
+    step = warp_lanes() >> 1
+    while step > 0:
+        if warp_read_int(ends, owner + step - 1) <= item:
+            owner += step
+        step = step >> 1
+    return owner
+
+
+@wp.func
 def draw_warp_pixels(
     p: PixelSetup,
     n: int,
@@ -694,13 +725,7 @@ def draw_warp_pixels(
     base = int(0)
     while base < total:  # the same rounds in every lane
         item = base + lane
-        # the lane whose pixels hold ``item``: the first with ends > item (binary lifting)
-        owner = int(0)
-        step = lanes >> 1
-        while step > 0:
-            if warp_read_int(ends, owner + step - 1) <= item:
-                owner += step
-            step = step >> 1
+        owner = warp_lane_of_item(ends, item)  # the lane whose pixels hold ``item``
         local = item - warp_read_int(starts, owner) + direct  # the owner drew its first ``direct`` itself
         # the owner's triangle: first what the fill rule needs, then (once that is no longer
         # live) what the depth test needs, so that fewer registers hold it at a time
@@ -751,6 +776,43 @@ def _name_variant(fn: Any, name: str, max_registers: int | None) -> None:
     fn.__name__ = fn.__qualname__ = name if max_registers is None else f"{name}_max{max_registers}regs"
 
 
+@wp.func
+def draw_pending_triangle(
+    tri: int,
+    vertices: wp.array(dtype=wp.vec4),
+    cell_keep: wp.array(dtype=wp.uint8),
+    cells: GridIndex,
+    height1: int,
+    width1: int,
+    inv_near: float,
+    count_hits: int,
+    direct_pixels: int,
+    large_pixels: int,
+    out_large: wp.array(dtype=wp.vec4i),
+    out_large_count: wp.array(dtype=wp.int32),
+    out_keys: wp.array(dtype=wp.uint64),
+    out_hits: wp.array(dtype=wp.int32),
+):
+    """Set up triangle ``tri`` (2·cell + k; none if negative) and draw it with the warp's other
+    lanes' (``draw_warp_pixels``), or queue it when it is too large for the pixel pass. Every
+    lane of the warp must call it."""
+    n = int(0)
+    p = PixelSetup()
+    view = int(0)
+    if tri >= 0:
+        k = tri & 1
+        vij = unravel_grid_index(cells, tri >> 1)
+        view = vij[0]
+        t = load_grid_triangle(vertices, cell_keep, inv_near, cells.rows + 1, cells.cols + 1, height1, width1, view, vij[1], vij[2], k, 0)
+        if t.valid != 0:
+            if is_pixel_pass_triangle(t, large_pixels):
+                n = int(box_pixels(t))
+                p = pixel_setup(t)
+            else:
+                queue_large_triangle(out_large, out_large_count, view, vij[1], vij[2], k)
+    draw_warp_pixels(p, n, direct_pixels, view * height1 * width1, width1, count_hits, out_keys, out_hits)
+
+
 def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -> wp.Kernel:
     """The drawing kernel (a factory, for register-capped variants in modules of their own)."""
 
@@ -758,7 +820,8 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         vertices: wp.array(dtype=wp.vec4),
         cell_keep: wp.array(dtype=wp.uint8),
         cells: GridIndex,
-        n_views: int,
+        n_triangles: int,
+        rounds: int,
         height1: int,
         width1: int,
         inv_near: float,
@@ -770,33 +833,51 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         out_keys: wp.array(dtype=wp.uint64),
         out_hits: wp.array(dtype=wp.int32),
     ):
-        # One thread per triangle, the two of a cell side by side (the launch is rounded up to
-        # whole warps; the extra lanes have none), each set up once, and the warp's 32 triangles
-        # drawn by the whole warp (``draw_warp_pixels``: each lane its first ``direct_pixels``
-        # box pixels, then the rest pooled), so the lanes stay in step whatever their boxes. A
-        # thread per cell, looping over its two, needed 95 registers to this 78
-        # (kernel_registers.py at fc234b5 and 7b2f275), probably because the compiler overlapped
-        # the second triangle's set-up with the first's drawing. A triangle whose box exceeds
-        # ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is queued instead
-        # (out_large_count counts every one, queued or not). The arrays are flat (B·H·W etc.):
-        # an index into a 3-D array costs three wraps and three 64-bit stride products per access.
-        index = wp.tid()
-        k = index & 1
-        vij = unravel_grid_index(cells, index >> 1)
-        view = vij[0]
+        # A warp takes ``rounds`` × 32 consecutive triangles (the two of a cell side by side), 32
+        # a round, one per lane, and frames each (``frame_grid_triangle``: its box). About half
+        # the boxes of a photograph's mesh hold no pixel centre, and a warp runs the rest of the
+        # set-up and the drawing once for all its lanes however few need it, so the triangles
+        # whose boxes hold one are first gathered into the lanes in order (``pending``) and set
+        # up and drawn 32 at a time (``draw_pending_triangle``): one such pass per 32 drawn
+        # triangles instead of one per 32 framed. The warp is the unit throughout (on the CPU,
+        # one lane, which draws each triangle it frames). A thread per cell, looping over its
+        # two, needed 95 registers to 78 (kernel_registers.py at fc234b5 and 7b2f275). A triangle
+        # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
+        # queued instead (out_large_count counts every one, queued or not). The arrays are flat
+        # (B·H·W etc.): an index into a 3-D array costs three wraps and three 64-bit stride
+        # products per access.
+        lanes = warp_lanes()
+        lane = warp_lane()
+        first = (wp.tid() - lane) * rounds  # the warp's first triangle
         height = cells.rows + 1
         width = cells.cols + 1
-        n = int(0)
-        p = PixelSetup()
-        if view < n_views:
-            t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, view, vij[1], vij[2], k)
-            if t.valid != 0:
-                if is_pixel_pass_triangle(t, large_pixels):
-                    n = int(box_pixels(t))
-                    p = pixel_setup(t)
-                else:
-                    queue_large_triangle(out_large, out_large_count, view, vij[1], vij[2], k)
-        draw_warp_pixels(p, n, direct_pixels, view * height1 * width1, width1, count_hits, out_keys, out_hits)
+        pending = int(-1)  # this lane's gathered triangle, -1 for none
+        n_pending = int(0)  # lanes 0 … n_pending − 1 hold one (the same in every lane)
+        for r in range(rounds + 1):  # the last round frames nothing and draws what is left
+            tri = first + r * lanes + lane
+            framed = int(0)
+            if r < rounds and tri < n_triangles:
+                vij = unravel_grid_index(cells, tri >> 1)
+                framed = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], tri & 1, 1).valid
+            ends = warp_inclusive_sum(framed)
+            total = warp_read_int(ends, lanes - 1)
+            # the round's framed triangles, in lane order, go to lanes n_pending, n_pending + 1, …
+            take = wp.min(total, lanes - n_pending)
+            if take > 0:
+                slot = lane - n_pending
+                got = warp_read_int(tri, warp_lane_of_item(ends, wp.clamp(slot, 0, lanes - 1)))
+                if slot >= 0 and slot < take:
+                    pending = got
+                n_pending += take
+            if n_pending == lanes or (r == rounds and n_pending > 0):  # a full warp, or the last
+                draw_pending_triangle(pending, vertices, cell_keep, cells, height1, width1, inv_near, count_hits, direct_pixels, large_pixels,
+                                      out_large, out_large_count, out_keys, out_hits)
+                pending = -1
+                n_pending = total - take  # the round's rest, in lanes 0, 1, …
+                if n_pending > 0:
+                    got = warp_read_int(tri, warp_lane_of_item(ends, wp.min(take + lane, lanes - 1)))
+                    if lane < n_pending:
+                        pending = got
 
     _name_variant(rasterize_triangles_kernel, "rasterize_triangles_kernel", max_registers)
     return wp.kernel(rasterize_triangles_kernel, module=module, **_kernel_options(module, max_registers))
@@ -835,7 +916,7 @@ def rasterize_large_kernel(
     slot = group
     while slot < n_queued:
         e = large[slot]
-        t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, e[0], e[1], e[2], e[3])
+        t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, e[0], e[1], e[2], e[3], 0)
         if t.valid != 0:  # always, for a queued triangle (the setup is deterministic)
             draw_triangle_rows(t, e[0] * height1 * width1, width1, t.y0 + lane, n_lanes, count_hits, out_keys, out_hits)
         slot += n_groups
@@ -869,7 +950,7 @@ def rasterize_overflow_kernel(
     for cell in range(wp.tid(), cell_keep.shape[0], n_threads):
         vij = unravel_grid_index(cells, cell)
         for k in range(2):
-            t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], k)
+            t = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], k, 0)
             if t.valid != 0 and not is_pixel_pass_triangle(t, large_pixels):
                 draw_triangle_rows(t, vij[0] * height1 * width1, width1, t.y0, 1, count_hits, out_keys, out_hits)
 
@@ -1118,6 +1199,7 @@ DEFAULT_QUEUE_CAPACITY = 1 << 20  # large triangles per call (16 MiB)
 # threads per SM instead of 3, for 24 B of stack.
 LARGE_PIXELS = 256  # triangles with a larger bounding box go to the large-triangle queue
 DIRECT_PIXELS = 1  # (CUDA) box pixels each lane tests itself before the warp pools the rest
+RASTER_ROUNDS = 4  # rounds of 32 triangles a warp frames before drawing those with box pixels (untimed: 2026-12-18)
 PASS_MAX_REGISTERS = 64  # (CUDA) register cap of the drawing kernel, where Warp can set one
 OVERFLOW_THREADS = 1 << 16  # threads of the overflow launch, striding over the cells (CUDA)
 
@@ -1148,6 +1230,7 @@ def rasterize_grid(
     near: float = 1e-3,
     direct_pixels: int | None = None,
     large_pixels: int = LARGE_PIXELS,
+    rounds: int = RASTER_ROUNDS,
     workspace: RasterWorkspace | None = None,
     max_registers: int | None = None,
     device: Any = None,
@@ -1156,8 +1239,9 @@ def rasterize_grid(
 ) -> wp.array:
     """Rasterise the grid mesh into view 1, nearest surface wins.
 
-    No host synchronisation. One launch, one thread per triangle, sets up each triangle once, and
-    the 32 lanes of a warp test their triangles' box pixels together, one pixel per lane per
+    No host synchronisation. One launch: each warp frames ``rounds`` × 32 triangles (their pixel
+    boxes), gathers those whose box holds a pixel centre into its lanes, sets each up once, 32 at
+    a time, and its 32 lanes test their triangles' box pixels together, one pixel per lane per
     round, after each lane has tested its first ``direct_pixels`` (on the CPU a warp is one
     thread, which draws its own), in int32. Triangles whose box exceeds ``large_pixels``
     or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near the camera can span
@@ -1177,6 +1261,8 @@ def rasterize_grid(
             pixel, and ``large_pixels`` on the CPU, which gains nothing from the pool (a CPU warp
             is one lane).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
+        rounds: how many rounds of 32 triangles (one per lane) a warp frames, gathering those
+            whose box holds a pixel centre and drawing them 32 at a time.
         workspace: scratch buffers (``make_raster_workspace``); default: allocated for this call.
         max_registers: a CUDA register cap (``__maxnreg__``) for the drawing kernel, which is
             then compiled on first use in a module of its own; 0: the compiler's
@@ -1184,7 +1270,7 @@ def rasterize_grid(
             (``cuda_max_registers``, Warp 1.17 or later), else the compiler's choice. The CPU
             ignores it.
 
-        The schedule (``direct_pixels``, ``large_pixels``, ``max_registers``, the workspace's
+        The schedule (``direct_pixels``, ``large_pixels``, ``rounds``, ``max_registers``, the workspace's
         queue capacity) changes the speed only, never the result.
 
     Returns:
@@ -1202,6 +1288,8 @@ def rasterize_grid(
         direct_pixels = _default_direct_pixels(device, large_pixels)
     if not isinstance(direct_pixels, (int, np.integer)) or direct_pixels < 0:
         raise InvalidValueError("direct_pixels", f"must be an integer ≥ 0, got {direct_pixels!r}")
+    if not isinstance(rounds, (int, np.integer)) or not 1 <= rounds <= 64:
+        raise InvalidValueError("rounds", f"must be an integer in [1, 64], got {rounds!r}")
     if max_registers is not None and (not isinstance(max_registers, (int, np.integer)) or not (max_registers == 0 or 16 <= max_registers <= 255)):
         raise InvalidValueError("max_registers", f"must be None, 0 or an integer in [16, 255], got {max_registers!r}")
     sizes: dict[str, int] = {}
@@ -1235,11 +1323,13 @@ def rasterize_grid(
     keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
     # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
     n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
-    threads = n_triangles if device.is_cpu else -(-n_triangles // 32) * 32
+    lanes = 1 if device.is_cpu else 32  # warp_lanes()
+    threads = -(-n_triangles // (lanes * rounds)) * lanes  # whole warps of ``rounds`` × lanes triangles each
+    flat_launch_size("cell_keep", (threads * rounds,))  # the kernel's triangle indices, in int32
     wp.launch(
         kernel,
         dim=threads,
-        inputs=[*grid, b, h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
+        inputs=[*grid, n_triangles, int(rounds), h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
         outputs=[ws.large, ws.large_count, *keys_and_hits],
         device=device,
     )
