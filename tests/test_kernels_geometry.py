@@ -335,6 +335,29 @@ def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
+@pytest.mark.parametrize("rounds", [1, 3, 8])
+def test_gathering_rounds_do_not_change_the_result(device, rng, rounds):
+    """However many rounds of 32 triangles a warp frames before drawing the ones whose box holds
+    a pixel centre (gathered 32 at a time, the rest of a round carried to the next draw), the
+    keys and hits are those of one triangle per lane, and the hits are the brute-force
+    reference's fill rule. The scene's triangle count is no multiple of 32 · rounds, so the last
+    warp frames past the end."""
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    assert (2 * cells.size) % (32 * 8) != 0
+    ws = raster.make_raster_workspace(vertices.shape, device=device)
+    runs = []
+    for r in (1, rounds):
+        hits = wp.zeros((3, *size1), dtype=wp.int32, device=device)
+        keys = raster.rasterize_grid(vertices, cells, size1=size1, rounds=r, large_pixels=32, workspace=ws, device=device, out_hits=hits)
+        runs.append((keys.numpy(), hits.numpy()))
+    np.testing.assert_array_equal(runs[1][0], runs[0][0])
+    np.testing.assert_array_equal(runs[1][1], runs[0][1])
+    _, _, ref_hits = ref.rasterize(ref.screen_of(vertices.numpy()), cells.numpy(), size1, 1e-3)
+    np.testing.assert_array_equal(runs[1][1], ref_hits)
+    with pytest.raises(InvalidValueError, match="rounds"):
+        raster.rasterize_grid(vertices, cells, size1=size1, rounds=0, device=device)
+
+
 def test_load_kernels_loads_the_drawing_kernel_the_defaults_launch(device, rng, monkeypatch):
     """``load_kernels`` must load every module the defaults launch before a thread pool starts;
     on CUDA the default register cap puts the drawing kernel in a module of its own."""
