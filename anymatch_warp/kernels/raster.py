@@ -857,8 +857,11 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
             tri = first + r * lanes + lane
             framed = int(0)
             if r < rounds and tri < n_triangles:
-                vij = unravel_grid_index(cells, tri >> 1)
-                framed = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], tri & 1, 1).valid
+                if lanes == 1:
+                    framed = 1  # a one-lane warp gains nothing by gathering: its draw frames again
+                else:
+                    vij = unravel_grid_index(cells, tri >> 1)
+                    framed = load_grid_triangle(vertices, cell_keep, inv_near, height, width, height1, width1, vij[0], vij[1], vij[2], tri & 1, 1).valid
             ends = warp_inclusive_sum(framed)
             total = warp_read_int(ends, lanes - 1)
             # the round's framed triangles, in lane order, go to lanes n_pending, n_pending + 1, …
