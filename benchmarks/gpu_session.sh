@@ -77,6 +77,7 @@ if [ "$what" = short ] || [ "$what" = short-stage ]; then
   for depth in scene noisy; do  # (bench_geometry.py --depth: nearly every cell drawn, or two thirds culled)
     for pkg in . .device/alt*; do
       [ -d $pkg/anymatch_warp ] || continue
+      [ $depth = noisy ] && [ $pkg != . ] && [ $pkg != .device/alt ] && continue  # the noisy depth: this package and the first variant only
       bench=$pkg/benchmarks/bench_geometry.py; [ -f $bench ] || bench=benchmarks/bench_geometry.py
       echo "# $pkg, depth $depth" >> "$geo"
       PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $bench --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
