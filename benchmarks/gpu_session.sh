@@ -109,7 +109,9 @@ if [ "$what" = table ]; then
   run timeout 30 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --graph --no-torch --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -5
   run timeout 60 $g --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee -a "$geo" | tail -3
   PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-}:$pkg/benchmarks timeout 60 python $pkg/benchmarks/probe_stage.py --views 64 --depth scene 2>&1 | tee "$out/probe_stage.txt" | tail -10
-  [ "$pkg" = . ] && timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
+  # the package's kernel tests, where it carries its tests/ (stage_device.sh ALT_COMMIT=… does)
+  [ -d $pkg/tests ] && run timeout 120 python -m pytest -q -p no:cacheprovider -k cuda $pkg/tests/test_kernels_geometry.py $pkg/tests/test_view.py \
+    $pkg/tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
   run timeout 100 python $pkg/benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -12
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
