@@ -1,7 +1,7 @@
 """Where rasterize_grid's time goes at 512² (a CUDA diagnostic, not a benchmark table): each CUDA
 activity of one call (the key fill, the drawing launch, the overflow and large-triangle
 launches) from Warp's activity timing; the whole call against its schedule (the box pixels each
-lane tests itself, the large-triangle threshold, the register cap), each checked for keys
+lane tests itself, the large-triangle threshold, the gathering rounds, the register cap), each checked for keys
 identical to the defaults'; and floors of the same launch shape: a kernel that only reads each
 cell's corners, a device-wide fill of the keys, and one 64-bit atomic min per key, as PTX atom
 (Warp's atomic_min) and as red (no value returned).
@@ -94,19 +94,21 @@ def main() -> None:
             timed[name] = time_it(fn, args.device, 3, 20)
             print(f"  {name:<44} {timed[name]:8.3f} ms")
         swept = []  # (ms, options) of every configuration whose keys were identical
-        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'max_registers':>13} {'ms':>8}  keys")
+        print(f"  {'direct_pixels':>13} {'large_pixels':>12} {'rounds':>6} {'max_registers':>13} {'ms':>8}  keys")
         caps = (None,) if d.is_cpu else (None, 0, 48, 56, 72, 80)  # None: the default cap
+        rounds = raster.RASTER_ROUNDS
         # the rows that compile nothing new first (a lease may end before the last)
-        configs = [(direct, 256, None) for direct in (0, 1, 2, 4)] + [(1, large, None) for large in (64, 128, 512, 1024)]
-        configs += [(direct, 256, regs) for regs in caps[1:] for direct in (0, 1, 2)]
-        for direct, large, regs in configs:
+        configs = [(1, 256, r, None) for r in (1, 2, 4, 8, 16) if r != rounds] + [(direct, 256, rounds, None) for direct in (0, 1, 2, 4)]
+        configs += [(1, large, rounds, None) for large in (64, 128, 512, 1024)]
+        configs += [(direct, 256, r, regs) for regs in caps[1:] for direct in (0, 1) for r in (rounds, 2 * rounds)]
+        for direct, large, r, regs in configs:
             fn = lambda: raster.rasterize_grid(stage.vertices, stage.cells, direct_pixels=direct, large_pixels=large,  # noqa: E731
-                                               max_registers=regs, **call)
+                                               rounds=r, max_registers=regs, **call)
             ms = time_it(fn, args.device, 2, 10)
             same = np.array_equal(stage.keys.numpy(), reference)
-            print(f"  {direct:>13} {large:>12} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
+            print(f"  {direct:>13} {large:>12} {r:>6} {str(regs):>13} {ms:8.3f}  {'identical' if same else 'DIFFER'}")
             if same:
-                swept.append((ms, dict(direct_pixels=direct, large_pixels=large, max_registers=regs)))
+                swept.append((ms, dict(direct_pixels=direct, large_pixels=large, rounds=r, max_registers=regs)))
         if swept:
             ms, best = min(swept, key=lambda r: r[0])
             print(f"  fastest with identical keys: {format_raster_options(best)}: {ms:.3f} ms (defaults {timed['rasterize_grid, defaults']:.3f} ms)")

@@ -19,9 +19,11 @@ floats order like their bits, and the triangle id breaks ties, so the result is 
 whoever draws which pixel, as long as every pass computes a pixel's key alike (one depth plane per
 triangle, ``inverse_depth_plane``). That leaves the schedule free. Drawing each cell's triangles
 in its own thread lets the lanes of a warp walk boxes of different sizes, so the warp runs their
-paths one after another. So one thread per triangle sets its triangle up once, and the 32 lanes
-of a warp pool their triangles' box pixels (after each has tested its first ``direct_pixels``
-itself): each round, every lane tests one pixel of the pool, reading its triangle's set-up from
+paths one after another, and it runs a triangle's set-up for all its lanes even when few need
+it (about half the boxes hold no pixel centre). So a warp first frames ``rounds`` × 32
+triangles (their boxes), gathers those whose box holds a pixel centre into its lanes, and sets
+them up and draws them 32 at a time: the 32 lanes pool their triangles' box pixels (after each
+has tested its first ``direct_pixels`` itself): each round, every lane tests one pixel of the pool, reading its triangle's set-up from
 the lane that made it (register shuffles), so a warp runs ⌈pooled pixels / 32⌉ rounds rather
 than its largest box. It draws in int32, for triangles whose corners span less than
 ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
@@ -1324,11 +1326,11 @@ def rasterize_grid(
     flat_launch_size("vertices", tuple(s.shape))
     grid = [s.flatten(), m.flatten(), grid_index(h - 1, w - 1)]
     keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
-    # a thread per triangle, in whole warps on CUDA (draw_warp_pixels needs every lane)
+    # whole warps on CUDA (the kernel's warp functions need every lane), of rounds × 32 triangles each
     n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
     lanes = 1 if device.is_cpu else 32  # warp_lanes()
-    threads = -(-n_triangles // (lanes * rounds)) * lanes  # whole warps of ``rounds`` × lanes triangles each
-    flat_launch_size("cell_keep", (threads * rounds,))  # the kernel's triangle indices, in int32
+    threads = -(-n_triangles // (lanes * rounds)) * lanes
+    flat_launch_size("cell_keep", (threads * rounds + lanes,))  # the kernel's triangle indices, in int32
     wp.launch(
         kernel,
         dim=threads,
