@@ -24,6 +24,8 @@ out=${OUT:-/tmp/out}; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 clang=$(python -c "import warp, os; print(os.path.join(os.path.dirname(warp.__file__), 'bin', 'warp-clang.so'))" 2>/dev/null)
 if [ -n "$clang" ] && [ ! -f "$clang" ] && [ -f /tmp/warp-clang.so.xz ]; then xz -dc /tmp/warp-clang.so.xz > "$clang"; fi
+# an A/B package's own bench_geometry.py (its API may differ from this tree's), else this tree's
+bench_of() { if [ -f "$1/benchmarks/bench_geometry.py" ]; then echo "$1/benchmarks/bench_geometry.py"; else echo benchmarks/bench_geometry.py; fi; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
   # every Warp test runs on cpu and cuda:0 (tests/conftest.py); tests of absent optional packages skip
@@ -58,10 +60,10 @@ if [ "$what" = raster ]; then
   for alt in .device/alt*; do
     [ -d $alt/anymatch_warp ] || continue
     echo "# $alt" >> "$out/geometry_alt.txt"
-    PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
+    PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python $(bench_of $alt) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
     # and with the sweep's pick (the variant must take the same rasterize_grid options)
     if [ -s "$out/best_raster.txt" ]; then
-      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
+      PYTHONPATH=$PWD/$alt:${PYTHONPATH:-} timeout 60 python $(bench_of $alt) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
         --raster $(cat "$out/best_raster.txt") 2>&1 | tee -a "$out/geometry_alt.txt" | tail -7
     fi
   done
@@ -78,9 +80,8 @@ if [ "$what" = short ] || [ "$what" = short-stage ]; then
     for pkg in . .device/alt*; do
       [ -d $pkg/anymatch_warp ] || continue
       [ $depth = noisy ] && [ $pkg != . ] && [ $pkg != .device/alt ] && continue  # the noisy depth: this package and the first variant only
-      bench=$pkg/benchmarks/bench_geometry.py; [ -f $bench ] || bench=benchmarks/bench_geometry.py
       echo "# $pkg, depth $depth" >> "$geo"
-      PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $bench --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
+      PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $(bench_of $pkg) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
         --no-torch --depth $depth 2>&1 | tee -a "$geo" | tail -7
     done
   done
@@ -98,7 +99,7 @@ fi
 if [ "$what" = table ]; then
   # the results table of one package (PKG=. or a .device/alt* folder, with its own benchmarks/):
   # the stage at B = 1 … 256 per launch with the torch splat, other sizes, a CUDA graph, the
-  # CPU/CUDA bit check, the floors, the kernel tests (this package only), then the event images
+  # CPU/CUDA bit check, the floors, the package's kernel tests (where it carries them), then the event images
   pkg=${PKG:-.}
   run() { PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} "$@"; }
   g="python $pkg/benchmarks/bench_geometry.py"

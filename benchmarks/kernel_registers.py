@@ -10,7 +10,7 @@ drawing kernel also with register caps of 48, 64 and 80 (5, 4 and 3 blocks of 25
 ``--cuobjdump`` (the ``cuobjdump`` of the nvidia-cuda-cuobjdump wheel runs without a GPU) adds
 each kernel's instruction count in SASS, static, before its first subroutine (the slow paths of
 divisions): all, integer (address arithmetic and index unravelling are most of it), float,
-global loads and stores. A static count is not a time, but it compares variants of one kernel.
+global loads and stores, and of those the 128-bit ones (a ``vec4`` of an aligned array). A static count is not a time, but it compares variants of one kernel.
 
 The numbers come from the cubin's ``.nv.info`` section (EIATTR_REGCOUNT 0x2f, EIATTR_FRAME_SIZE
 0x11). Occupancy assumes blocks of 256 threads (Warp's default) and 64 Ki registers per SM
@@ -78,17 +78,21 @@ def sass_counts(cuobjdump: str, cubin: str) -> dict[str, dict[str, int]]:
         calls = [int(t, 16) for _, i in code for t in re.findall(r"CALL\.REL\.NOINC (0x[0-9a-f]+)", i)]
         end = min(calls, default=1 << 62)
         ops = collections.Counter()
+        wide = 0
         for address, instruction in code:
             words = instruction.split()
-            op = (words[1] if words[0].startswith("@") else words[0]).split(".")[0]
+            full = words[1] if words[0].startswith("@") else words[0]
+            op = full.split(".")[0]
             if address < end and op != "NOP":
                 ops[op] += 1
+                wide += op in ("LDG", "STG") and full.endswith(".128")
         out[name] = {
             "all": sum(ops.values()),
             "int": sum(ops[k] for k in _INTEGER_OPS),
             "float": sum(v for k, v in ops.items() if k.startswith("F") or k in ("MUFU", "HFMA2")),
             "ldg": ops["LDG"],
             "stg": ops["STG"],
+            "wide": wide,
         }
     return out
 
@@ -102,7 +106,7 @@ def main() -> None:
     from anymatch_warp.kernels import events, geometry, normals, raster
 
     print(f"sm_{args.arch}, warp {wp.__version__}; occupancy for blocks of 256 threads")
-    sass_header = f" {'SASS':>6} {'int':>5} {'float':>5} {'LDG':>4} {'STG':>4}" if args.cuobjdump else ""
+    sass_header = f" {'SASS':>6} {'int':>5} {'float':>5} {'LDG':>4} {'STG':>4} {'128b':>4}" if args.cuobjdump else ""
     print(f"{'kernel':<40} {'regs':>5} {'stack B':>8} {'occupancy':>10}{sass_header}")
     capped = [raster._capped_kernel(regs).module for regs in (48, 64, 80)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -114,7 +118,7 @@ def main() -> None:
                     blocks = min(65536 // (256 * per_thread), 8)
                     short = name.split("_cuda_kernel")[0].rsplit("_", 1)[0]
                     c = counts.get(name)
-                    sass = f" {c['all']:>6} {c['int']:>5} {c['float']:>5} {c['ldg']:>4} {c['stg']:>4}" if c else ""
+                    sass = f" {c['all']:>6} {c['int']:>5} {c['float']:>5} {c['ldg']:>4} {c['stg']:>4} {c['wide']:>4}" if c else ""
                     print(f"{short:<40} {r['regs']:>5} {r.get('frame', 0):>8} {blocks * 256 / 2048:>9.0%}{sass}")
 
 

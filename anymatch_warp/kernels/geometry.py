@@ -59,24 +59,22 @@ def transform_point(T: wp.mat44, p: wp.vec3) -> wp.vec3:
 
 
 @wp.func
-def project_point(p: wp.vec3, K: wp.mat33) -> wp.vec3:
-    """Camera point → (u, v, z): pixel coordinates and z-depth. Points with z ≤ 0 give (0, 0, z),
-    so no inf/NaN reaches the rasteriser, which rejects them by their z."""
+def project_vertex(p: wp.vec3, K: wp.mat33, depth0: float) -> wp.vec4:
+    """Camera-1 point of a grid vertex → (u, v, 1/z, depth0): its pixel coordinates, its inverse
+    depth and its view-0 depth. Points with z ≤ 0 give (0, 0, 0, depth0): an inverse depth of 0
+    marks a vertex behind camera 1."""
     if p[2] <= 0.0:
-        return wp.vec3(0.0, 0.0, p[2])
+        return wp.vec4(0.0, 0.0, 0.0, depth0)
     inv_z = 1.0 / p[2]  # one division for u and v
-    return wp.vec3(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], p[2])
+    return wp.vec4(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], inv_z, depth0)
 
 
 @wp.func
-def project_vertex(p: wp.vec3, K: wp.mat33, depth0: float) -> wp.vec4:
-    """Camera-1 point of a grid vertex → (u, v, 1/z, depth0): ``project_point``'s (u, v) with
-    the inverse depth in place of z, and the vertex's view-0 depth. Points with z ≤ 0 give
-    (0, 0, 0, depth0): an inverse depth of 0 marks a vertex behind camera 1."""
-    if p[2] <= 0.0:
-        return wp.vec4(0.0, 0.0, 0.0, depth0)
-    inv_z = 1.0 / p[2]
-    return wp.vec4(K[0, 0] * p[0] * inv_z + K[0, 2], K[1, 1] * p[1] * inv_z + K[1, 2], inv_z, depth0)
+def project_point(p: wp.vec3, K: wp.mat33) -> wp.vec3:
+    """Camera point → (u, v, z): pixel coordinates and z-depth. Points with z ≤ 0 give (0, 0, z),
+    so no inf/NaN follows them (``project_vertex``'s u and v)."""
+    q = project_vertex(p, K, 0.0)
+    return wp.vec3(q[0], q[1], p[2])
 
 
 @wp.func

@@ -22,10 +22,10 @@ in its own thread lets the lanes of a warp walk boxes of different sizes, so the
 paths one after another, and it runs a triangle's set-up for all its lanes even when few need
 it (about half the boxes hold no pixel centre). So a warp first frames ``rounds`` × 32
 triangles (their boxes), gathers those whose box holds a pixel centre into its lanes, and sets
-them up and draws them 32 at a time: the 32 lanes pool their triangles' box pixels (after each
-has tested its first ``direct_pixels`` itself): each round, every lane tests one pixel of the pool, reading its triangle's set-up from
-the lane that made it (register shuffles), so a warp runs ⌈pooled pixels / 32⌉ rounds rather
-than its largest box. It draws in int32, for triangles whose corners span less than
+them up and draws them 32 at a time. The 32 lanes pool their triangles' box pixels (after each
+has tested its first ``direct_pixels`` itself): each round, every lane tests one pixel of the
+pool, reading its triangle's set-up from the lane that made it (register shuffles), so a warp
+runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. It draws in int32, for triangles whose corners span less than
 ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
 and those threads test only the rows' spans. (A schedule that counted every cell's box pixels,
 laid them out by a prefix sum and tested them in equal chunks per thread in a second launch was
@@ -842,8 +842,9 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         # whose boxes hold one are first gathered into the lanes in order (``pending``) and set
         # up and drawn 32 at a time (``draw_pending_triangle``): one such pass per 32 drawn
         # triangles instead of one per 32 framed. The warp is the unit throughout (on the CPU,
-        # one lane, which draws each triangle it frames). A thread per cell, looping over its
-        # two, needed 95 registers to 78 (kernel_registers.py at fc234b5 and 7b2f275). A triangle
+        # one lane, which draws each triangle it frames). (An earlier kernel with a thread per
+        # cell, looping over its two triangles, needed 95 registers: kernel_registers.py at
+        # fc234b5 and 7b2f275.) A triangle
         # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
         # queued instead (out_large_count counts every one, queued or not). The arrays are flat
         # (B·H·W etc.): an index into a 3-D array costs three wraps and three 64-bit stride
