@@ -15,6 +15,10 @@
 #   PKG=.device/alt bash benchmarks/gpu_session.sh table   (about three minutes: the results table of one
 #   package, PKG=. by default: the stage at B = 1 … 256, other sizes, a CUDA graph, the CPU/CUDA
 #   check, the floors, the kernel tests and the event images)
+#   bash benchmarks/gpu_session.sh lean   (one call of about five minutes, when little device time is
+#   left: the stage at B = 64 under the defaults, the drawing kernel's CUDA tests and the CPU/CUDA
+#   bit check, the stage under each .device/alt* package, the rest of the batch sizes, the noisy
+#   depth and the event images, in that order of need)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -95,6 +99,22 @@ if [ "$what" = short ] || [ "$what" = short-rest ]; then
   timeout 60 python benchmarks/bench_geometry.py --devices cpu cuda:0 --no-torch --batches 16 --sizes 512 --repeat 3 --depth scene 2>&1 | tee "$out/geometry_check.txt" | tail -3
   PYTHONPATH=${PYTHONPATH:-}:benchmarks timeout 150 python benchmarks/probe_raster.py --views 64 > "$out/probe.txt" 2>&1; head -40 "$out/probe.txt"
   timeout 120 python -m pytest -q -p no:cacheprovider -k cuda tests/test_kernels_geometry.py tests/test_view.py tests/test_grid_index.py 2>&1 | tee "$out/tests.txt" | tail -4
+fi
+if [ "$what" = lean ]; then
+  geo="$out/geometry_lean.txt"; : > "$geo"
+  g="python benchmarks/bench_geometry.py"
+  timeout 60 $g --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee -a "$geo" | tail -7
+  timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling)" \
+    tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
+  for pkg in .device/alt*; do
+    [ -d $pkg/anymatch_warp ] || continue
+    echo "# $pkg, depth scene" >> "$geo"
+    PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $(bench_of $pkg) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
+      --no-torch --depth scene 2>&1 | tee -a "$geo" | tail -3
+  done
+  timeout 60 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
+  timeout 40 $g --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --no-torch --depth noisy 2>&1 | tee -a "$geo" | tail -2
+  timeout 80 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -8
 fi
 if [ "$what" = table ]; then
   # the results table of one package (PKG=. or a .device/alt* folder, with its own benchmarks/):
