@@ -30,6 +30,9 @@ clang=$(python -c "import warp, os; print(os.path.join(os.path.dirname(warp.__fi
 if [ -n "$clang" ] && [ ! -f "$clang" ] && [ -f /tmp/warp-clang.so.xz ]; then xz -dc /tmp/warp-clang.so.xz > "$clang"; fi
 # an A/B package's own bench_geometry.py (its API may differ from this tree's), else this tree's
 bench_of() { if [ -f "$1/benchmarks/bench_geometry.py" ]; then echo "$1/benchmarks/bench_geometry.py"; else echo benchmarks/bench_geometry.py; fi; }
+# the stage of package $1 at B = 64, 512², per launch, on depth $2 (scene or noisy)
+stage_at_64() { PYTHONPATH=$PWD/$1:${PYTHONPATH:-} timeout 60 python $(bench_of $1) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 \
+  --per-kernel --no-torch --depth $2; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
   # every Warp test runs on cpu and cuda:0 (tests/conftest.py); tests of absent optional packages skip
@@ -85,8 +88,7 @@ if [ "$what" = short ] || [ "$what" = short-stage ]; then
       [ -d $pkg/anymatch_warp ] || continue
       [ $depth = noisy ] && [ $pkg != . ] && [ $pkg != .device/alt ] && continue  # the noisy depth: this package and the first variant only
       echo "# $pkg, depth $depth" >> "$geo"
-      PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $(bench_of $pkg) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
-        --no-torch --depth $depth 2>&1 | tee -a "$geo" | tail -7
+      stage_at_64 $pkg $depth 2>&1 | tee -a "$geo" | tail -7
     done
   done
 fi
@@ -103,17 +105,16 @@ fi
 if [ "$what" = lean ]; then
   geo="$out/geometry_lean.txt"; : > "$geo"
   g="python benchmarks/bench_geometry.py"
-  timeout 60 $g --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene 2>&1 | tee -a "$geo" | tail -7
+  stage_at_64 . scene 2>&1 | tee -a "$geo" | tail -7
   timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling)" \
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
   for pkg in .device/alt*; do
     [ -d $pkg/anymatch_warp ] || continue
     echo "# $pkg, depth scene" >> "$geo"
-    PYTHONPATH=$PWD/$pkg:${PYTHONPATH:-} timeout 60 python $(bench_of $pkg) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel \
-      --no-torch --depth scene 2>&1 | tee -a "$geo" | tail -3
+    stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | tail -3
   done
   timeout 60 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
-  timeout 40 $g --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --no-torch --depth noisy 2>&1 | tee -a "$geo" | tail -2
+  stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7
   timeout 80 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -8
 fi
 if [ "$what" = table ]; then
