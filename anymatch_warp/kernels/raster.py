@@ -25,8 +25,8 @@ triangles (their boxes), gathers those whose box holds a pixel centre into its l
 them up and draws them 32 at a time. The 32 lanes pool their triangles' box pixels (after each
 has tested its first ``direct_pixels`` itself): each round, every lane tests one pixel of the
 pool, reading its triangle's set-up from the lane that made it (register shuffles), so a warp
-runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. It draws in int32, for triangles whose corners span less than
-``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
+runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. It draws in int32, for triangles
+whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
 and those threads test only the rows' spans. (A schedule that counted every cell's box pixels,
 laid them out by a prefix sum and tested them in equal chunks per thread in a second launch was
 slower on an H200, 2026-12-15: docs/PERFORMANCE.md.)
@@ -796,8 +796,9 @@ def draw_pending_triangle(
     out_hits: wp.array(dtype=wp.int32),
 ):
     """Set up triangle ``tri`` (2·cell + k; none if negative) and draw it with the warp's other
-    lanes' (``draw_warp_pixels``), or queue it when it is too large for the pixel pass. Every
-    lane of the warp must call it."""
+    lanes' (``draw_warp_pixels``), or queue it when it is too large for the pixel pass. The
+    gathering hands lanes only triangle indices, so this loads the corners and frames the
+    triangle again (``load_grid_triangle`` in full). Every lane of the warp must call it."""
     n = int(0)
     p = PixelSetup()
     view = int(0)
@@ -844,11 +845,10 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         # triangles instead of one per 32 framed. The warp is the unit throughout (on the CPU,
         # one lane, which draws each triangle it frames). (An earlier kernel with a thread per
         # cell, looping over its two triangles, needed 95 registers: kernel_registers.py at
-        # fc234b5 and 7b2f275.) A triangle
-        # whose box exceeds ``large_pixels``, or whose corners span SMALL_EXTENT_PX or more, is
-        # queued instead (out_large_count counts every one, queued or not). The arrays are flat
-        # (B·H·W etc.): an index into a 3-D array costs three wraps and three 64-bit stride
-        # products per access.
+        # fc234b5 and 7b2f275.) A triangle whose box exceeds ``large_pixels``, or whose corners
+        # span SMALL_EXTENT_PX or more, is queued instead (out_large_count counts every one,
+        # queued or not). The arrays are flat (B·H·W etc.): an index into a 3-D array costs three
+        # wraps and three 64-bit stride products per access.
         lanes = warp_lanes()
         lane = warp_lane()
         first = (wp.tid() - lane) * rounds  # the warp's first triangle
