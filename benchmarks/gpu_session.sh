@@ -104,7 +104,6 @@ if [ "$what" = short ] || [ "$what" = short-rest ]; then
 fi
 if [ "$what" = lean ]; then
   geo="$out/geometry_lean.txt"; : > "$geo"
-  g="python benchmarks/bench_geometry.py"
   stage_at_64 . scene 2>&1 | tee -a "$geo" | tail -7
   timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling)" \
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
@@ -113,7 +112,7 @@ if [ "$what" = lean ]; then
     echo "# $pkg, depth scene" >> "$geo"
     stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | tail -3
   done
-  timeout 60 $g --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
+  timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
   stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7
   timeout 80 python benchmarks/bench_events.py --repeats 5 --devices cuda:0 2>&1 | tee "$out/events.txt" | tail -8
 fi

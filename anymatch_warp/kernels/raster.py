@@ -26,10 +26,10 @@ them up and draws them 32 at a time. The 32 lanes pool their triangles' box pixe
 has tested its first ``direct_pixels`` itself): each round, every lane tests one pixel of the
 pool, reading its triangle's set-up from the lane that made it (register shuffles), so a warp
 runs ⌈pooled pixels / 32⌉ rounds rather than its largest box. It draws in int32, for triangles
-whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that gives each one many threads,
-and those threads test only the rows' spans. (A schedule that counted every cell's box pixels,
-laid them out by a prefix sum and tested them in equal chunks per thread in a second launch was
-slower on an H200, 2026-12-15: docs/PERFORMANCE.md.)
+whose corners span less than ``SMALL_EXTENT_PX``. Larger triangles are queued for a launch that
+gives each one many threads, and those threads test only the rows' spans. (A schedule that
+counted every cell's box pixels, laid them out by a prefix sum and tested them in equal chunks
+per thread in a second launch was slower on an H200, 2026-12-15: docs/PERFORMANCE.md.)
 
 The mesh's vertices come as ``project_grid_vertices`` makes them, one ``wp.vec4`` (u, v, 1/z1,
 z0) each: the corners of a triangle are three aligned 128-bit loads, and no kernel divides by a
