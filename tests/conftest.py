@@ -11,9 +11,18 @@ _DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
 
 @pytest.fixture(params=_DEVICES)
-def device(request):
-    """Every Warp test runs on ``cpu``, and on ``cuda:0`` where a GPU is present."""
-    return request.param
+def device(request, monkeypatch):
+    """Every Warp test runs on ``cpu``, and on ``cuda:0`` where a GPU is present. A test that
+    parametrises it indirectly with "cpu-warps" also runs on "cpu-warps": the CPU with
+    Warp's cooperative blocks (``wp.config.enable_cpu_blocks``, Warp 1.20 or later), where the
+    drawing kernel's warps are 32 lanes as on CUDA, so the schedule that only a GPU ran before
+    (the gathering, the pool's shuffles) is tested wherever the suite runs."""
+    if request.param != "cpu-warps":
+        return request.param
+    if not hasattr(wp.config, "enable_cpu_blocks"):
+        pytest.skip(f"Warp {wp.__version__} has no cooperative CPU blocks (1.20 or later)")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    return "cpu"
 
 
 @pytest.fixture

@@ -9,6 +9,12 @@ from anymatch_warp.errors import InvalidValueError, ShapeError
 from anymatch_warp.kernels import geometry, raster
 
 
+# The drawing kernel's tests also run on the CPU with 32-lane warps (conftest's "cpu-warps").
+on_warp_lane_devices = pytest.mark.parametrize(
+    "device", ["cpu", "cpu-warps"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else []), indirect=True
+)
+
+
 def random_intrinsics(rng, b, h, w, f=(0.5, 1.5), c=(0.3, 0.7)):
     K = np.zeros((b, 3, 3))
     K[:, 0, 0] = rng.uniform(*f, b) * w
@@ -138,6 +144,7 @@ def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
     return depth, K0, K1, T, (h1, w1)
 
 
+@on_warp_lane_devices
 def test_rasterize_matches_brute_force_reference(device, rng):
     depth, K0, K1, T, size1 = _random_scene(rng)
     vertices = geometry.project_grid_vertices(depth, K0.astype(np.float32), T.astype(np.float32), K1.astype(np.float32), device=device)
@@ -158,6 +165,7 @@ def test_rasterize_matches_brute_force_reference(device, rng):
     assert (~empty).sum() > 0.5 * empty.size
 
 
+@on_warp_lane_devices
 @pytest.mark.parametrize("queued", [False, True])
 def test_rasterize_magnified_matches_brute_force_reference(device, rng, queued):
     """Triangles magnified ~6× (boxes many columns wide, so their rows are narrowed to the edges'
@@ -195,6 +203,7 @@ def _largest_pixel_pass_box(vertices: np.ndarray, size1: tuple[int, int]) -> int
     return int(pixels[small].max())
 
 
+@on_warp_lane_devices
 def test_pixel_pass_at_its_int32_limit_matches_brute_force_reference(device, rng):
     """Triangles magnified ~60× (corners up to just under SMALL_EXTENT_PX apart, boxes up to
     64×64 pixels) go to the pixel pass, whose int32 edge values are then near their bound, or,
@@ -312,14 +321,84 @@ def _scene_of_uneven_triangles(rng, device):
     return vertices, geometry.cull_depth_edges(depth, rtol=0.5, device=device), size1
 
 
+@wp.kernel
+def _warp_functions_kernel(
+    values: wp.array(dtype=wp.int32),
+    sources: wp.array(dtype=wp.int32),
+    items: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.int32),
+    reads: wp.array(dtype=wp.int32),
+    float_reads: wp.array(dtype=wp.float32),
+    owners: wp.array(dtype=wp.int32),
+    lanes: wp.array(dtype=wp.vec2i),
+):
+    i = wp.tid()
+    x = values[i]
+    ends = raster.warp_inclusive_sum(x)
+    sums[i] = ends
+    reads[i] = raster.warp_read_int(x, sources[i])
+    float_reads[i] = raster.warp_read_float(float(x) * 0.25, sources[i])
+    owners[i] = raster.warp_lane_of_item(ends, items[i])
+    lanes[i] = wp.vec2i(raster.warp_lane(), raster.warp_lanes())
+
+
+@on_warp_lane_devices
+def test_warp_functions_match_numpy(device, rng, request):
+    """The drawing kernel's warp functions against numpy, per warp of ``warp_lanes_of(device)``
+    lanes (one on the plain CPU, where each is the identity): the inclusive sum over lanes, a read
+    of another lane's int and float (source lanes taken mod the warp, as CUDA's shuffles do), and
+    the lane whose items hold a given item of the warp's list."""
+    n_warps, width = 6, raster.warp_lanes_of(device)
+    assert width == (1 if request.node.callspec.params["device"] == "cpu" else 32)
+    n = 32 * n_warps
+    values = rng.integers(0, 5, n).astype(np.int32)
+    sources = rng.integers(0, 64, n).astype(np.int32)
+    ends = values.reshape(-1, width).cumsum(axis=1)
+    items = rng.integers(0, ends[:, -1:].max() + 3, n).astype(np.int32)  # some past every lane's end
+    outs = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.int32, wp.int32, wp.float32, wp.int32, wp.vec2i)]
+    wp.launch(_warp_functions_kernel, dim=n, inputs=[values, sources, items], outputs=outs, device=device, block_dim=32)
+    sums, reads, float_reads, owners, lanes = (a.numpy() for a in outs)
+    warp_of = np.arange(n) // width
+    np.testing.assert_array_equal(sums, ends.ravel())
+    np.testing.assert_array_equal(reads, values.reshape(-1, width)[warp_of, sources % width])
+    np.testing.assert_array_equal(float_reads, values.reshape(-1, width)[warp_of, sources % width] * np.float32(0.25))
+    want_owner = [min(np.searchsorted(ends[w], item, side="right"), width - 1) for w, item in zip(warp_of, items)]
+    np.testing.assert_array_equal(owners, want_owner)
+    np.testing.assert_array_equal(lanes, np.stack([np.arange(n) % width, np.full(n, width)], axis=1))
+
+
+@wp.kernel
+def _early_return_kernel(values: wp.array(dtype=wp.int32), reads: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    reads[i] = -1
+    if i % 32 == 5:
+        return  # a bug: the other lanes then shuffle without lane 5
+    reads[i] = raster.warp_read_int(values[i], 0)
+
+
+@pytest.mark.parametrize("device", ["cpu-warps"], indirect=True)
+def test_cpu_warps_report_a_lane_missing_from_a_shuffle(device, capfd):
+    """On the CPU with 32-lane warps, a shuffle that a lane of the warp no longer reaches (undefined
+    on CUDA) prints what happened and hands back a poisoned value, so a drawing kernel with such a
+    bug gives results that fail the tests above instead of passing by chance."""
+    values = np.arange(64, dtype=np.int32)
+    reads = wp.empty(64, dtype=wp.int32, device=device)
+    wp.launch(_early_return_kernel, dim=64, inputs=[values], outputs=[reads], device=device, block_dim=32)
+    got = reads.numpy()
+    assert got[5] == got[37] == -1
+    assert np.all(np.delete(got, [5, 37]) == 0x7EAD)
+    assert "31 of 32 lanes reached the shuffle" in capfd.readouterr().out
+
+
+@on_warp_lane_devices
 @pytest.mark.parametrize("direct_pixels, max_registers", [(0, None), (0, 64), (1, None), (2, None), (4, 64), (1 << 10, None)])
 def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_pixels, max_registers):
     """Each lane drawing its first ``direct_pixels`` box pixels, then the warp's lanes pooling
     the rest (all, some or none of them), with or without a register cap (a module of its own,
     compiled with the same options), gives the keys and hits of all pooled without a cap and the
     fill rule's hit counts of the brute-force reference, on a scene of 1 to ~100-pixel triangles,
-    some of them queued. On the CPU a warp is one lane, which draws its own pixels whatever the
-    setting."""
+    some of them queued. On the plain CPU a warp is one lane, which draws its own pixels whatever
+    the setting."""
     vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
     ws = raster.make_raster_workspace(vertices.shape, device=device)
     runs = []
@@ -335,6 +414,7 @@ def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_
     np.testing.assert_array_equal(runs[1][1], ref_hits)
 
 
+@on_warp_lane_devices
 @pytest.mark.parametrize("rounds", [1, 3, 8])
 def test_gathering_rounds_do_not_change_the_result(device, rng, rounds):
     """However many rounds of 32 triangles a warp frames before drawing the ones whose box holds
@@ -374,6 +454,7 @@ def test_load_kernels_loads_the_drawing_kernel_the_defaults_launch(device, rng, 
     assert launched[0] is expected
 
 
+@on_warp_lane_devices
 def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels(device, rng):
     """A triangle too large for the pixel pass is queued even when its lane could draw it
     (direct_pixels > large_pixels), so when the queue overflows, the overflow launch,
@@ -388,6 +469,7 @@ def test_overflow_draws_no_triangle_twice_when_direct_pixels_exceed_large_pixels
     np.testing.assert_array_equal(hits.numpy(), ref_hits)
 
 
+@on_warp_lane_devices
 @pytest.mark.parametrize("large_pixels, capacity, size", [(1, 1 << 12, 24), (4, 10, 24), (256, 1 << 12, 24), (1, 1 << 15, 160)])
 def test_large_triangle_pass_gives_identical_results(device, rng, large_pixels, capacity, size):
     """Queued triangles (drawn by many threads) and overflow (drawn by the overflow launch) give the

@@ -594,15 +594,20 @@ def box_pixel(x0: int, y0: int, width: int, local: int) -> wp.vec2i:
     return wp.vec2i(x0 + local - row * width, y0 + row)
 
 
-# Warp-level cooperation for the drawing kernel. On CUDA a warp is 32 lanes; Warp's CPU backend
+# Warp-level cooperation for the drawing kernel. On CUDA a warp is 32 lanes. Warp's CPU backend
 # runs one thread at a time, so there a "warp" is one lane and each function below is the identity:
 # the same kernel source draws a lane's own pixels on the CPU and the warp's pooled pixels on CUDA.
+# Warp 1.20 can also run a CPU block's threads as cooperative fibers (``wp.config.enable_cpu_blocks``);
+# a CPU module built for blocks of 32 (WP_TILE_BLOCK_DIM) then has 32-lane warps, and a shuffle is a
+# store to the block's slots, the block's barrier, a load and a barrier again, so the tests run the
+# CUDA schedule on the CPU (``warp_lanes_of``). A lane that has returned while the others shuffle is
+# a bug on CUDA too; there the CPU prints it and hands back a poisoned value, so the results differ.
 # The kernels that call these launch a multiple of 32 threads, so every lane reaches every call.
 
 
 @wp.func_native(
     """
-#if defined(__CUDA_ARCH__)
+#if defined(__CUDA_ARCH__) || WP_TILE_BLOCK_DIM == 32
 return 32;
 #else
 return 1;
@@ -610,7 +615,7 @@ return 1;
 """
 )
 def warp_lanes() -> int:
-    """Lanes of a warp: 32 on CUDA, 1 on the CPU."""
+    """Lanes of a warp: 32 on CUDA and in a CPU block of 32 fibers, else 1 on the CPU."""
     ...
 
 
@@ -618,13 +623,15 @@ def warp_lanes() -> int:
     """
 #if defined(__CUDA_ARCH__)
 return (int)(threadIdx.x & 31u);
+#elif WP_TILE_BLOCK_DIM == 32
+return wp_cpu_get_thread_idx();
 #else
 return 0;
 #endif
 """
 )
 def warp_lane() -> int:
-    """This thread's lane in its warp (0 on the CPU)."""
+    """This thread's lane in its warp (0 on the CPU but in a block of 32 fibers)."""
     ...
 
 
@@ -632,6 +639,17 @@ def warp_lane() -> int:
     """
 #if defined(__CUDA_ARCH__)
 return __shfl_sync(0xffffffffu, x, lane);
+#elif WP_TILE_BLOCK_DIM == 32
+static int slots[32];
+slots[wp_cpu_get_thread_idx()] = x;
+wp_cpu_tile_sync();
+int y = slots[lane & 31];
+if (wp_cpu_get_active_count() != 32) {
+    printf("warp_read_int: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
+    y = (int)0x7ead;
+}
+wp_cpu_tile_sync();
+return y;
 #else
 return x;
 #endif
@@ -646,6 +664,17 @@ def warp_read_int(x: int, lane: int) -> int:
     """
 #if defined(__CUDA_ARCH__)
 return __shfl_sync(0xffffffffu, x, lane);
+#elif WP_TILE_BLOCK_DIM == 32
+static float slots[32];
+slots[wp_cpu_get_thread_idx()] = x;
+wp_cpu_tile_sync();
+float y = slots[lane & 31];
+if (wp_cpu_get_active_count() != 32) {
+    printf("warp_read_float: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
+    y = (float)0x7ead;
+}
+wp_cpu_tile_sync();
+return y;
 #else
 return x;
 #endif
@@ -664,6 +693,20 @@ const int me = (int)(threadIdx.x & 31u);
 for (int d = 1; d < 32; d <<= 1) {
     const int y = __shfl_up_sync(0xffffffffu, sum, d);
     if (me >= d) sum += y;
+}
+#elif WP_TILE_BLOCK_DIM == 32
+static int slots[32];
+const int me = wp_cpu_get_thread_idx();
+for (int d = 1; d < 32; d <<= 1) {
+    slots[me] = sum;
+    wp_cpu_tile_sync();
+    int y = me >= d ? slots[me - d] : 0;
+    if (wp_cpu_get_active_count() != 32) {
+        printf("warp_inclusive_sum: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
+        y = 0x7ead;
+    }
+    wp_cpu_tile_sync();
+    sum += y;
 }
 #endif
 return sum;
@@ -1174,9 +1217,17 @@ def _capped_kernel(max_registers: int) -> wp.Kernel:
     return _rasterize_triangles("unique", max_registers)
 
 
+def warp_lanes_of(device: Any) -> int:
+    """The lanes of the drawing kernel's warps on ``device`` (``warp_lanes``): 32 on CUDA; on the
+    CPU 1, or 32 where Warp runs CPU blocks as cooperative fibers (``wp.config.enable_cpu_blocks``,
+    Warp 1.20 or later), which ``rasterize_grid`` then launches in blocks of 32."""
+    device = wp.get_device(device)
+    return 32 if not device.is_cpu or getattr(wp.config, "enable_cpu_blocks", False) else 1
+
+
 def _default_direct_pixels(device: Any, large_pixels: int) -> int:
     """``rasterize_grid``'s ``direct_pixels`` default (its docstring says why)."""
-    return int(large_pixels) if device.is_cpu else DIRECT_PIXELS
+    return int(large_pixels) if warp_lanes_of(device) == 1 else DIRECT_PIXELS
 
 
 def _register_cap(device: Any, max_registers: int | None) -> int | None:
@@ -1329,7 +1380,7 @@ def rasterize_grid(
     keys_and_hits = [out.flatten(), None if hits is None else hits.flatten()]
     # whole warps on CUDA (the kernel's warp functions need every lane), of rounds × 32 triangles each
     n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
-    lanes = 1 if device.is_cpu else 32  # warp_lanes()
+    lanes = warp_lanes_of(device)
     threads = -(-n_triangles // (lanes * rounds)) * lanes
     flat_launch_size("cell_keep", (threads * rounds + lanes,))  # the kernel's triangle indices, in int32
     wp.launch(
@@ -1338,6 +1389,7 @@ def rasterize_grid(
         inputs=[*grid, n_triangles, int(rounds), h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
         outputs=[ws.large, ws.large_count, *keys_and_hits],
         device=device,
+        **({"block_dim": lanes} if device.is_cpu and lanes > 1 else {}),  # a CPU block of 32 fibers is one warp
     )
     capacity = ws.large.shape[0]
     overflow_threads = 1 if device.is_cpu else min(m.size, OVERFLOW_THREADS)
