@@ -105,7 +105,7 @@ fi
 if [ "$what" = lean ]; then
   geo="$out/geometry_lean.txt"; : > "$geo"
   stage_at_64 . scene 2>&1 | tee -a "$geo" | tail -7
-  timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling)" \
+  timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling or warp_functions)" \
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
   for pkg in .device/alt*; do
     [ -d $pkg/anymatch_warp ] || continue

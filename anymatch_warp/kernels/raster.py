@@ -885,8 +885,8 @@ def _rasterize_triangles(module: Any = None, max_registers: int | None = None) -
         # set-up and the drawing once for all its lanes however few need it, so the triangles
         # whose boxes hold one are first gathered into the lanes in order (``pending``) and set
         # up and drawn 32 at a time (``draw_pending_triangle``): one such pass per 32 drawn
-        # triangles instead of one per 32 framed. The warp is the unit throughout (on the CPU,
-        # one lane, which draws each triangle it frames). (An earlier kernel with a thread per
+        # triangles instead of one per 32 framed. The warp is the unit throughout (on the plain
+        # CPU, one lane, which draws each triangle it frames). (An earlier kernel with a thread per
         # cell, looping over its two triangles, needed 95 registers: kernel_registers.py at
         # fc234b5 and 7b2f275.) A triangle whose box exceeds ``large_pixels``, or whose corners
         # span SMALL_EXTENT_PX or more, is queued instead (out_large_count counts every one,
@@ -1314,9 +1314,10 @@ def rasterize_grid(
         near: triangles with a corner nearer than the near plane z = near (1/z > 1/near, in
             float32) or behind camera 1 are rejected.
         direct_pixels: how many of its box pixels each lane tests itself before the warp pools the
-            rest (0: all pooled). Default ``DIRECT_PIXELS`` on CUDA, where most boxes hold one
-            pixel, and ``large_pixels`` on the CPU, which gains nothing from the pool (a CPU warp
-            is one lane).
+            rest (0: all pooled). Default ``DIRECT_PIXELS`` where warps are 32 lanes (CUDA, and
+            the CPU with ``wp.config.enable_cpu_blocks``: ``warp_lanes_of``), as most boxes hold
+            one pixel, and ``large_pixels`` on the plain CPU, which gains nothing from the pool
+            (its warp is one lane).
         large_pixels: bounding-box size (pixels) above which a triangle is queued.
         rounds: how many rounds of 32 triangles (one per lane) a warp frames, gathering those
             whose box holds a pixel centre and drawing them 32 at a time.
