@@ -390,6 +390,21 @@ def test_cpu_warps_report_a_lane_missing_from_a_shuffle(device, capfd):
     assert "31 of 32 lanes reached the shuffle" in capfd.readouterr().out
 
 
+@pytest.mark.parametrize("device", ["cpu-warps"], indirect=True)
+def test_cpu_warps_draw_alike_from_several_threads(device, rng):
+    """The CPU's 32-lane warps exchange values through slots shared by the process, so
+    ``rasterize_grid`` runs one such launch at a time: threads drawing at once all get the keys
+    of a lone call."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
+    want = raster.rasterize_grid(vertices, cells, size1=size1, device=device).numpy()
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda _: raster.rasterize_grid(vertices, cells, size1=size1, device=device).numpy(), range(8)))
+    for out in outs:
+        np.testing.assert_array_equal(out, want)
+
+
 @on_warp_lane_devices
 @pytest.mark.parametrize("direct_pixels, max_registers", [(0, None), (0, 64), (1, None), (2, None), (4, 64), (1 << 10, None)])
 def test_pooling_and_register_caps_do_not_change_the_result(device, rng, direct_pixels, max_registers):

@@ -44,8 +44,10 @@ every array of a grid. The launch functions take and return (B, H, W) arrays as 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -598,10 +600,11 @@ def box_pixel(x0: int, y0: int, width: int, local: int) -> wp.vec2i:
 # runs one thread at a time, so there a "warp" is one lane and each function below is the identity:
 # the same kernel source draws a lane's own pixels on the CPU and the warp's pooled pixels on CUDA.
 # Warp 1.20 can also run a CPU block's threads as cooperative fibers (``wp.config.enable_cpu_blocks``);
-# a CPU module built for blocks of 32 (WP_TILE_BLOCK_DIM) then has 32-lane warps, and a shuffle is a
-# store to the block's slots, the block's barrier, a load and a barrier again, so the tests run the
-# CUDA schedule on the CPU (``warp_lanes_of``). A lane that has returned while the others shuffle is
-# a bug on CUDA too; there the CPU prints it and hands back a poisoned value, so the results differ.
+# a CPU module built for blocks of 32 (WP_TILE_BLOCK_DIM) then has 32-lane warps, and a shuffle is
+# a store to static slots (so one such launch at a time: ``_CPU_WARP_SLOTS``), the block's barrier,
+# a load and the barrier again, so the tests run the CUDA schedule on the CPU (``warp_lanes_of``).
+# A lane that has returned while the others shuffle is a bug on CUDA too; there the CPU prints it
+# and hands back a poisoned value, so the results differ.
 # The kernels that call these launch a multiple of 32 threads, so every lane reaches every call.
 
 
@@ -1217,6 +1220,12 @@ def _capped_kernel(max_registers: int) -> wp.Kernel:
     return _rasterize_triangles("unique", max_registers)
 
 
+# The CPU's 32-lane warps exchange values through static slots (the CPU JIT has no thread-local
+# storage; Warp's own CPU tile storage is static on x86-64 for the same reason), so one such
+# launch runs at a time in a process; a CPU launch returns when it is done.
+_CPU_WARP_SLOTS = threading.Lock()
+
+
 def warp_lanes_of(device: Any) -> int:
     """The lanes of the drawing kernel's warps on ``device`` (``warp_lanes``): 32 on CUDA; on the
     CPU 1, or 32 where Warp runs CPU blocks as cooperative fibers (``wp.config.enable_cpu_blocks``,
@@ -1384,14 +1393,16 @@ def rasterize_grid(
     lanes = warp_lanes_of(device)
     threads = -(-n_triangles // (lanes * rounds)) * lanes
     flat_launch_size("cell_keep", (threads * rounds + lanes,))  # the kernel's triangle indices, in int32
-    wp.launch(
-        kernel,
-        dim=threads,
-        inputs=[*grid, n_triangles, int(rounds), h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
-        outputs=[ws.large, ws.large_count, *keys_and_hits],
-        device=device,
-        **({"block_dim": lanes} if device.is_cpu and lanes > 1 else {}),  # a CPU block of 32 fibers is one warp
-    )
+    cpu_warps = device.is_cpu and lanes > 1  # a CPU block of 32 fibers is one warp
+    with _CPU_WARP_SLOTS if cpu_warps else contextlib.nullcontext():
+        wp.launch(
+            kernel,
+            dim=threads,
+            inputs=[*grid, n_triangles, int(rounds), h1, w1, inv_near, count_hits, int(direct_pixels), int(large_pixels)],
+            outputs=[ws.large, ws.large_count, *keys_and_hits],
+            device=device,
+            **({"block_dim": lanes} if cpu_warps else {}),
+        )
     capacity = ws.large.shape[0]
     overflow_threads = 1 if device.is_cpu else min(m.size, OVERFLOW_THREADS)
     wp.launch(
