@@ -12,11 +12,11 @@ _DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
 @pytest.fixture(params=_DEVICES)
 def device(request, monkeypatch):
-    """Every Warp test runs on ``cpu``, and on ``cuda:0`` where a GPU is present. A test that
-    parametrises it indirectly with "cpu-warps" also runs on "cpu-warps": the CPU with
-    Warp's cooperative blocks (``wp.config.enable_cpu_blocks``, Warp 1.20 or later), where the
-    drawing kernel's warps are 32 lanes as on CUDA, so the schedule that only a GPU ran before
-    (the gathering, the pool's shuffles) is tested wherever the suite runs."""
+    """Every Warp test runs on ``cpu``, and on ``cuda:0`` where a GPU is present. A test may
+    also ask for "cpu-warps" (indirect parametrisation): the CPU with Warp's cooperative blocks
+    (``wp.config.enable_cpu_blocks``, Warp 1.20 or later), where the drawing kernel's warps are
+    32 lanes as on CUDA, so its CUDA schedule (the gathering, the pool's shuffles) is tested
+    wherever the suite runs."""
     if request.param != "cpu-warps":
         return request.param
     if not hasattr(wp.config, "enable_cpu_blocks"):

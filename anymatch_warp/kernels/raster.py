@@ -634,7 +634,7 @@ return 0;
 """
 )
 def warp_lane() -> int:
-    """This thread's lane in its warp (0 on the CPU but in a block of 32 fibers)."""
+    """This thread's lane in its warp (0 on the plain CPU)."""
     ...
 
 
