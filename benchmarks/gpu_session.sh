@@ -17,8 +17,8 @@
 #   check, the floors, the kernel tests and the event images)
 #   bash benchmarks/gpu_session.sh lean   (one call of about five minutes, when little device time is
 #   left: the stage at B = 64 under the defaults, the drawing kernel's CUDA tests and the CPU/CUDA
-#   bit check, the stage under each .device/alt* package, the rest of the batch sizes, the noisy
-#   depth and the event images, in that order of need)
+#   bit check, the stage under each .device/alt* package, then with rounds 1, 2 and 8, the rest of
+#   the batch sizes, the noisy depth and the event images, in that order of need)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -111,6 +111,12 @@ if [ "$what" = lean ]; then
     [ -d $pkg/anymatch_warp ] || continue
     echo "# $pkg, depth scene" >> "$geo"
     stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | tail -3
+  done
+  # the gathering's rounds (a launch argument: no new compile)
+  for r in 1 2 8; do
+    echo "# rounds=$r, depth scene" >> "$geo"
+    timeout 40 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
+      --raster rounds=$r 2>&1 | tee -a "$geo" | tail -3
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
   stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7
