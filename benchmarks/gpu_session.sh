@@ -116,7 +116,7 @@ if [ "$what" = lean ]; then
   for r in 1 2 8; do
     echo "# rounds=$r, depth scene" >> "$geo"
     timeout 40 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
-      --raster rounds=$r 2>&1 | tee -a "$geo" | tail -3
+      --raster rounds=$r 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
   stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7
