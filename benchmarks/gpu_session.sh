@@ -110,7 +110,7 @@ if [ "$what" = lean ]; then
   for pkg in .device/alt*; do
     [ -d $pkg/anymatch_warp ] || continue
     echo "# $pkg, depth scene" >> "$geo"
-    stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | tail -3
+    stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
   done
   # the gathering's rounds (a launch argument: no new compile)
   for r in 1 2 8; do
