@@ -109,12 +109,12 @@ if [ "$what" = lean ]; then
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
   for pkg in .device/alt*; do
     [ -d $pkg/anymatch_warp ] || continue
-    echo "# $pkg, depth scene" >> "$geo"
+    echo "# $pkg, depth scene" | tee -a "$geo"
     stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
   done
   # the gathering's rounds (a launch argument: no new compile)
   for r in 1 2 8; do
-    echo "# rounds=$r, depth scene" >> "$geo"
+    echo "# rounds=$r, depth scene" | tee -a "$geo"
     timeout 40 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
       --raster rounds=$r 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
   done
