@@ -638,51 +638,36 @@ def warp_lane() -> int:
     ...
 
 
-@wp.func_native(
-    """
+def _read_lane_snippet(ctype: str, name: str) -> str:
+    """The body of ``name``(x, lane) for x of C type ``ctype``: a shuffle on CUDA, the static
+    slots and the block's barrier on the CPU's 32-lane warps, x itself on the plain CPU."""
+    return f"""
 #if defined(__CUDA_ARCH__)
 return __shfl_sync(0xffffffffu, x, lane);
 #elif WP_TILE_BLOCK_DIM == 32
-static int slots[32];
+static {ctype} slots[32];
 slots[wp_cpu_get_thread_idx()] = x;
 wp_cpu_tile_sync();
-int y = slots[lane & 31];
-if (wp_cpu_get_active_count() != 32) {
-    printf("warp_read_int: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
-    y = (int)0x7ead;
-}
+{ctype} y = slots[lane & 31];
+if (wp_cpu_get_active_count() != 32) {{
+    printf("{name}: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
+    y = ({ctype})0x7ead;
+}}
 wp_cpu_tile_sync();
 return y;
 #else
 return x;
 #endif
 """
-)
+
+
+@wp.func_native(_read_lane_snippet("int", "warp_read_int"))
 def warp_read_int(x: int, lane: int) -> int:
     """Lane ``lane``'s value of x (every lane of the warp must call it)."""
     ...
 
 
-@wp.func_native(
-    """
-#if defined(__CUDA_ARCH__)
-return __shfl_sync(0xffffffffu, x, lane);
-#elif WP_TILE_BLOCK_DIM == 32
-static float slots[32];
-slots[wp_cpu_get_thread_idx()] = x;
-wp_cpu_tile_sync();
-float y = slots[lane & 31];
-if (wp_cpu_get_active_count() != 32) {
-    printf("warp_read_float: %d of 32 lanes reached the shuffle\\n", wp_cpu_get_active_count());
-    y = (float)0x7ead;
-}
-wp_cpu_tile_sync();
-return y;
-#else
-return x;
-#endif
-"""
-)
+@wp.func_native(_read_lane_snippet("float", "warp_read_float"))
 def warp_read_float(x: float, lane: int) -> float:
     """Lane ``lane``'s value of x (every lane of the warp must call it)."""
     ...
