@@ -30,9 +30,9 @@ clang=$(python -c "import warp, os; print(os.path.join(os.path.dirname(warp.__fi
 if [ -n "$clang" ] && [ ! -f "$clang" ] && [ -f /tmp/warp-clang.so.xz ]; then xz -dc /tmp/warp-clang.so.xz > "$clang"; fi
 # an A/B package's own bench_geometry.py (its API may differ from this tree's), else this tree's
 bench_of() { if [ -f "$1/benchmarks/bench_geometry.py" ]; then echo "$1/benchmarks/bench_geometry.py"; else echo benchmarks/bench_geometry.py; fi; }
-# the stage of package $1 at B = 64, 512², per launch, on depth $2 (scene or noisy)
+# the stage of package $1 at B = 64, 512², per launch, on depth $2 (scene or noisy); more arguments go to the bench
 stage_at_64() { PYTHONPATH=$PWD/$1:${PYTHONPATH:-} timeout 60 python $(bench_of $1) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 \
-  --per-kernel --no-torch --depth $2; }
+  --per-kernel --no-torch --depth $2 "${@:3}"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
   # every Warp test runs on cpu and cuda:0 (tests/conftest.py); tests of absent optional packages skip
@@ -115,8 +115,7 @@ if [ "$what" = lean ]; then
   # the gathering's rounds (a launch argument: no new compile)
   for r in 1 2 8; do
     echo "# rounds=$r, depth scene" | tee -a "$geo"
-    timeout 40 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --repeat 20 --per-kernel --no-torch --depth scene \
-      --raster rounds=$r 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
+    stage_at_64 . scene --raster rounds=$r 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
   stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7

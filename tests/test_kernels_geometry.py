@@ -1,5 +1,7 @@
 """Geometry and raster kernels against float64 numpy references on random inputs."""
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 import warp as wp
@@ -359,9 +361,10 @@ def test_warp_functions_match_numpy(device, rng, request):
     wp.launch(_warp_functions_kernel, dim=n, inputs=[values, sources, items], outputs=outs, device=device, block_dim=32)
     sums, reads, float_reads, owners, lanes = (a.numpy() for a in outs)
     warp_of = np.arange(n) // width
+    read = values.reshape(-1, width)[warp_of, sources % width]
     np.testing.assert_array_equal(sums, ends.ravel())
-    np.testing.assert_array_equal(reads, values.reshape(-1, width)[warp_of, sources % width])
-    np.testing.assert_array_equal(float_reads, values.reshape(-1, width)[warp_of, sources % width] * np.float32(0.25))
+    np.testing.assert_array_equal(reads, read)
+    np.testing.assert_array_equal(float_reads, read * np.float32(0.25))
     want_owner = [min(np.searchsorted(ends[w], item, side="right"), width - 1) for w, item in zip(warp_of, items)]
     np.testing.assert_array_equal(owners, want_owner)
     np.testing.assert_array_equal(lanes, np.stack([np.arange(n) % width, np.full(n, width)], axis=1))
@@ -395,8 +398,6 @@ def test_cpu_warps_draw_alike_from_several_threads(device, rng):
     """The CPU's 32-lane warps exchange values through slots shared by the process, so
     ``rasterize_grid`` runs one such launch at a time: threads drawing at once all get the keys
     of a lone call."""
-    from concurrent.futures import ThreadPoolExecutor
-
     vertices, cells, size1 = _scene_of_uneven_triangles(rng, device)
     want = raster.rasterize_grid(vertices, cells, size1=size1, device=device).numpy()
     with ThreadPoolExecutor(4) as pool:
