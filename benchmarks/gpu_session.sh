@@ -16,9 +16,10 @@
 #   package, PKG=. by default: the stage at B = 1 … 256, other sizes, a CUDA graph, the CPU/CUDA
 #   check, the floors, the kernel tests and the event images)
 #   bash benchmarks/gpu_session.sh lean   (one call of about five minutes, when little device time is
-#   left: the stage at B = 64 under the defaults, plain and from a CUDA graph, the drawing kernel's CUDA tests and the CPU/CUDA
-#   bit check, the stage under each .device/alt* package, then with rounds 1, 2 and 8, the rest of
-#   the batch sizes, the noisy depth and the event images, in that order of need)
+#   left: the stage at B = 64 under the defaults, plain and from a CUDA graph, the drawing
+#   kernel's CUDA tests and the CPU/CUDA bit check, the stage under each .device/alt* package,
+#   then with rounds 1, 2 and 8, the rest of the batch sizes, the noisy depth and the event
+#   images, in that order of need)
 #   bash benchmarks/gpu_session.sh scale   (Ray from .device/ray, staged by benchmarks/stage_ray.sh; the render
 #   job against the number of Ray workers on the GPU, with its utilisation; SCALE_FRESH=0 skips the
 #   second sequence, a fresh Ray per worker count)
@@ -106,7 +107,7 @@ if [ "$what" = lean ]; then
   geo="$out/geometry_lean.txt"; : > "$geo"
   stage_at_64 . scene 2>&1 | tee -a "$geo" | tail -7
   # the same launches replayed from a captured CUDA graph (issue 6: capture where launch overhead shows)
-  timeout 40 python benchmarks/bench_geometry.py --devices cuda:0 --batches 64 --sizes 512 --graph --no-torch --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -1
+  stage_at_64 . scene --graph 2>&1 | tee -a "$geo" | grep -E "^warp\+graph "
   timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling or warp_functions)" \
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
   for pkg in .device/alt*; do
