@@ -34,6 +34,8 @@ bench_of() { if [ -f "$1/benchmarks/bench_geometry.py" ]; then echo "$1/benchmar
 # the stage of package $1 at B = 64, 512², per launch, on depth $2 (scene or noisy); more arguments go to the bench
 stage_at_64() { PYTHONPATH=$PWD/$1:${PYTHONPATH:-} timeout 60 python $(bench_of $1) --devices cuda:0 --batches 64 --sizes 512 --repeat 20 \
   --per-kernel --no-torch --depth $2 "${@:3}"; }
+# of a stage_at_64 log: its stage row, its rasteriser row and any error (so a failed run shows why)
+key_rows() { grep -E "^warp|^  rasterize_grid|Error"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv | tee "$out/gpu.txt"
 if [ "$what" = tests ] || [ "$what" = all ]; then
   # every Warp test runs on cpu and cuda:0 (tests/conftest.py); tests of absent optional packages skip
@@ -107,18 +109,18 @@ if [ "$what" = lean ]; then
   geo="$out/geometry_lean.txt"; : > "$geo"
   stage_at_64 . scene 2>&1 | tee -a "$geo" | tail -7
   # the same launches replayed from a captured CUDA graph (issue 6: capture where launch overhead shows)
-  stage_at_64 . scene --graph 2>&1 | tee -a "$geo" | grep -E "^warp\+graph "
+  stage_at_64 . scene --graph 2>&1 | tee -a "$geo" | key_rows
   timeout 150 python -m pytest -q -p no:cacheprovider -k "cuda and (gathering or brute_force or bit_identical or pooling or warp_functions)" \
     tests/test_kernels_geometry.py 2>&1 | tee "$out/tests.txt" | tail -4
   for pkg in .device/alt*; do
     [ -d $pkg/anymatch_warp ] || continue
     echo "# $pkg, depth scene" | tee -a "$geo"
-    stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
+    stage_at_64 $pkg scene 2>&1 | tee -a "$geo" | key_rows
   done
   # the gathering's rounds (a launch argument: no new compile)
   for r in 1 2 8; do
     echo "# rounds=$r, depth scene" | tee -a "$geo"
-    stage_at_64 . scene --raster rounds=$r 2>&1 | tee -a "$geo" | grep -E "^warp |^  rasterize_grid"
+    stage_at_64 . scene --raster rounds=$r 2>&1 | tee -a "$geo" | key_rows
   done
   timeout 60 python benchmarks/bench_geometry.py --devices cuda:0 --batches 1 16 64 256 --sizes 512 --repeat 20 --depth scene 2>&1 | tee -a "$geo" | tail -6
   stage_at_64 . noisy 2>&1 | tee -a "$geo" | tail -7
