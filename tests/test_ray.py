@@ -26,6 +26,12 @@ SMALL = ["--size", "48", "--pairs-per-image", "2", "--eta", "0", "--workers", "1
 N_DEMO = 4
 
 
+def ray_config(workers: int) -> RenderConfig:
+    """SMALL's settings, for a Renderer driven by a RayExecutor in the test."""
+    return RenderConfig(size=48, pairs_per_image=2, eta=0.0, workers=1, batch_size=1, modalities=("ir", "depth", "event"),
+                        executor="ray", ray_workers=workers)
+
+
 def invoke(*args):
     return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
@@ -81,14 +87,14 @@ def test_one_and_two_workers_write_the_local_executors_files(local_ray, referenc
 @needs_ray
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, tmp_path, workers):
-    """With one worker, chunks still wait in the queue when it dies, and the requeued chunk is
-    sent to it while it restarts: all must be done by the restarted worker, none fail."""
-    from anymatch_warp.pipeline.ray_executor import RayExecutor
+    """The chunks in flight on a worker killed with SIGKILL are redone once each: none is sent to
+    it while it restarts (such a call fails at once and would count against the chunk; on a slow
+    machine chunks failed three times so), none fails, the files are the local ones. With one
+    worker the queue waits for the restarted worker."""
+    from anymatch_warp.pipeline.ray_executor import MAX_IN_FLIGHT_PER_WORKER, RayExecutor
 
     out = tmp_path / "kill"
-    config = RenderConfig(size=48, pairs_per_image=2, eta=0.0, workers=1, batch_size=1, modalities=("ir", "depth", "event"),
-                          executor="ray", ray_workers=workers)
-    renderer = Renderer(f"demo:{N_DEMO}", out, config)
+    renderer = Renderer(f"demo:{N_DEMO}", out, ray_config(workers))
     job = renderer.start()
     killed = []
 
@@ -103,7 +109,8 @@ def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, 
     executor = RayExecutor(renderer, on_chunk_done=kill_a_busy_worker)
     executor.execute(job)
     renderer.finish(job, "complete")
-    assert killed and executor.redone >= 1
+    assert killed and 1 <= len(executor.redone) <= MAX_IN_FLIGHT_PER_WORKER
+    assert len(set(executor.redone)) == len(executor.redone)  # each lost chunk redone once
     assert renderer.stats.failures == 0 and renderer.stats.pairs_written == 2 * N_DEMO  # redone, none lost twice
     ids = [r["pair_id"] for r in read_manifest(out)]
     assert len(ids) == len(set(ids)) == 2 * N_DEMO
@@ -113,6 +120,43 @@ def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, 
     r = invoke("render", f"demo:{N_DEMO}", out, *SMALL, "--executor", "ray")  # a rerun has nothing left to do
     assert r.exit_code == 0 and len(read_manifest(out)) == 2 * N_DEMO
     assert re.search(r"already finished\s+(\d+)", r.output).group(1) == str(2 * N_DEMO)
+
+
+@needs_ray
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_worker_dead_for_good_leaves_its_work_to_the_others(local_ray, reference, tmp_path, workers):
+    """A worker Ray will not restart (``ray.kill(no_restart=True)``; a lost node can end the same
+    way) is given up at once: with another worker left, that one does all the work; with none, the
+    unfinished images are recorded as failed (stage ``worker``) and a rerun resumes them."""
+    from anymatch_warp.pipeline.ray_executor import RayExecutor
+
+    out = tmp_path / "dead"
+    renderer = Renderer(f"demo:{N_DEMO}", out, ray_config(workers))
+    job = renderer.start()
+    killed = []
+
+    def kill_a_busy_worker_for_good(executor, chunk_index):
+        if not killed:
+            busy = [a for a, n in enumerate(executor.in_flight) if n > 0][0]
+            local_ray.kill(executor.workers[busy], no_restart=True)
+            killed.append(busy)
+
+    executor = RayExecutor(renderer, on_chunk_done=kill_a_busy_worker_for_good)
+    executor.execute(job)
+    renderer.finish(job, "complete")
+    assert killed and not executor.ready[killed[0]] and sum(executor.ready) == workers - 1
+    done = renderer.stats.pairs_written // 2
+    if workers == 2:
+        assert renderer.stats.failures == 0 and done == N_DEMO
+    else:
+        assert 1 <= done < N_DEMO and renderer.stats.failures == N_DEMO - done
+        rows = [json.loads(line) for line in (out / "failures.jsonl").read_text().splitlines()]
+        assert len(rows) == N_DEMO - done
+        assert all(row["stage"] == "worker" and "all 1 Ray workers are gone" in row["reason"] for row in rows)
+        r = invoke("render", f"demo:{N_DEMO}", out, *SMALL, "--executor", "ray")  # the rerun resumes
+        assert r.exit_code == 0, r.output
+    assert file_contents(out) == file_contents(reference)
+    assert sorted_rows(out) == sorted_rows(reference)
 
 
 @needs_ray

@@ -17,7 +17,12 @@ Structure (docs/SCALING.md):
   rows; the driver alone appends them, so there is one manifest and no concurrent appends
   (network file systems do not make appends atomic).
 * Faults: a chunk whose actor dies (killed, out of memory, node lost) is requeued and redone
-  on a restarted or other actor; only the chunks in flight on that actor are lost. A chunk
+  on a restarted or other actor; only the chunks in flight on that actor are lost. A dead
+  actor gets no work until a ``pid()`` probe answers from its restarted process (a call sent
+  while it restarts fails at once with ``ActorUnavailableError``, and would count against the
+  chunk); one that is not back within ``RESTART_WAIT_S`` is given up and the others share
+  its work (at once if Ray says it is dead for good); with none left the queue is recorded as
+  failed, for a rerun to resume. A chunk
   that kills its worker ``max_attempts`` times is recorded as failed (stage ``worker``). Pair
   folders a dead actor renamed into place without its rows reaching the driver are replaced
   by the redo, or removed by the next run's ``DatasetWriter.open``; a rerun resumes as a local
@@ -34,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import time
 from collections import deque
 from pathlib import Path
 from typing import Any, Callable
@@ -42,6 +48,8 @@ from anymatch_warp.errors import ConfigError
 from anymatch_warp.pipeline.writer import DISCARDED, FAILURES, MANIFEST, DatasetWriter
 
 MAX_IN_FLIGHT_PER_WORKER = 2
+RESTART_WAIT_S = 300.0  # a restart loads every backend (model weights): minutes on a busy node
+PROBE_INTERVAL_S = 0.25
 
 
 def import_ray():
@@ -118,9 +126,11 @@ class RayExecutor:
             rows are written (tests use it to kill a worker mid-run).
         max_attempts: tries per chunk before its items are recorded as failed.
 
-    Attributes after/while running: ``workers`` (actor handles), ``pids`` (their process ids at
-    start), ``in_flight`` (actor index → number of chunks running on it or queued there),
-    ``redone`` (chunks requeued after a worker died).
+    Attributes after/while running: ``workers`` (actor handles), ``pids`` (their process ids, as
+    each last reported), ``in_flight`` (actor index → number of chunks running on it or queued
+    there), ``ready`` (actor index → whether it takes work: False from its death until its
+    restarted process answers), ``redone`` (the index of each chunk requeued after its worker
+    died, once per requeue).
     """
 
     def __init__(self, renderer, *, on_chunk_done: Callable[["RayExecutor", int], None] | None = None,
@@ -131,7 +141,8 @@ class RayExecutor:
         self.workers: list[Any] = []
         self.pids: list[int] = []
         self.in_flight: list[int] = []
-        self.redone = 0
+        self.ready: list[bool] = []
+        self.redone: list[int] = []
         self.fixed_cluster = False  # whether Ray was started here, on this machine alone
 
     def _plan(self, ray, n_chunks: int) -> tuple[int, dict, str]:
@@ -177,6 +188,7 @@ class RayExecutor:
                 ray.shutdown()
 
     def _run(self, ray, job) -> None:
+        from anymatch_warp.pipeline.backends import one_line_reason
         from anymatch_warp.pipeline.render import pair_id
 
         r, cfg = self.renderer, self.renderer.config
@@ -190,7 +202,10 @@ class RayExecutor:
         # Waiting here also makes every worker load its backends before any work is queued.
         self.pids = ray.get([w.pid.remote() for w in self.workers])
         self.in_flight = [0] * n
+        self.ready = [True] * n
         running: dict[Any, tuple[int, _Chunk]] = {}
+        probes: dict[Any, int] = {}  # pid() calls to actors that died, answered once they are back
+        down_since = [0.0] * n
         per_image = cfg.pairs_per_image
 
         def submit(a: int) -> None:
@@ -199,22 +214,50 @@ class RayExecutor:
             running[self.workers[a].process.remote(chunk.items, ids & r.writer.finished)] = (a, chunk)
             self.in_flight[a] += 1
 
+        def probe(a: int) -> None:
+            probes[self.workers[a].pid.remote()] = a
+
         while queue or running:
             for a in range(n):
-                while queue and self.in_flight[a] < MAX_IN_FLIGHT_PER_WORKER:
+                while self.ready[a] and queue and self.in_flight[a] < MAX_IN_FLIGHT_PER_WORKER:
                     submit(a)
-            (ref,), _ = ray.wait(list(running), num_returns=1)
+            if not running and not probes:  # every worker given up: nothing can take the queue
+                while queue:
+                    self._fail_chunk(queue.popleft(), f"all {n} Ray workers are gone (dead for good, or not back "
+                                                      f"within {RESTART_WAIT_S:g} s of dying); rerun to resume")
+                break
+            (ref,), _ = ray.wait([*running, *probes], num_returns=1)
+            if ref in probes:
+                a = probes.pop(ref)
+                try:
+                    self.pids[a] = ray.get(ref)
+                    self.ready[a] = True
+                except ray.exceptions.RayActorError as exc:  # restarting (unavailable): ask again
+                    dead_for_good = isinstance(exc, ray.exceptions.ActorDiedError)  # Ray will not restart it
+                    if not dead_for_good and time.monotonic() - down_since[a] < RESTART_WAIT_S:
+                        time.sleep(PROBE_INTERVAL_S)
+                        probe(a)
+                    else:
+                        logging.getLogger("anymatch_warp").warning(
+                            "ray worker %d is gone (%s); the others take its work", a,
+                            "dead for good" if dead_for_good else f"not back within {RESTART_WAIT_S:g} s")
+                continue
             a, chunk = running.pop(ref)
             self.in_flight[a] -= 1
             try:
                 result = ray.get(ref)
             except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
+                if self.ready[a]:  # the first of its chunks to report the death
+                    self.ready[a] = False
+                    down_since[a] = time.monotonic()
+                    probe(a)
                 chunk.attempts += 1
                 if chunk.attempts < self.max_attempts:
-                    self.redone += 1
+                    self.redone.append(chunk.index)
                     queue.appendleft(chunk)  # redo it first: it is the oldest work
                 else:
-                    self._fail_chunk(chunk, exc)
+                    self._fail_chunk(chunk, f"the Ray worker died {chunk.attempts} times on this batch "
+                                            f"({type(exc).__name__}: {one_line_reason(exc, 160)})")
                 continue
             except ray.exceptions.RayTaskError as exc:
                 raise exc.as_instanceof_cause() from None  # a bug in the stages: as the local executor would
@@ -233,11 +276,8 @@ class RayExecutor:
             r.on_failure(source, stage, reason)
         r.on_progress(r.stats)
 
-    def _fail_chunk(self, chunk: _Chunk, exc: BaseException) -> None:
+    def _fail_chunk(self, chunk: _Chunk, reason: str) -> None:
         r = self.renderer
-        from anymatch_warp.pipeline.backends import one_line_reason
-
-        reason = f"the Ray worker died {chunk.attempts} times on this batch ({type(exc).__name__}: {one_line_reason(exc, 160)})"
         for w in chunk.items:
             r.writer.append_row(FAILURES, {"source": str(w.source), "stage": "worker", "reason": reason})
             r.failures.append((w.source, "worker", reason))
