@@ -1,5 +1,6 @@
 """``render --executor ray`` on a local Ray (2 CPUs): 1 and 2 workers write the same files as
-the local executor, a killed worker loses only its in-flight samples (redone), reruns resume.
+the local executor, a killed worker loses only its in-flight samples (redone), a worker dead
+for good leaves its work to the others, reruns resume.
 Skipped when ray is not installed (it is the optional extra ``anymatch-warp[ray]``)."""
 
 import importlib.util
@@ -88,8 +89,8 @@ def test_one_and_two_workers_write_the_local_executors_files(local_ray, referenc
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_killed_worker_loses_only_its_in_flight_samples(local_ray, reference, tmp_path, workers):
     """The chunks in flight on a worker killed with SIGKILL are redone once each: none is sent to
-    it while it restarts (such a call fails at once and would count against the chunk; on a slow
-    machine chunks failed three times so), none fails, the files are the local ones. With one
+    it while it restarts (such a call fails and would count against the chunk; with Ray 2.61
+    chunks were redone twice so), none fails, the files are the local ones. With one
     worker the queue waits for the restarted worker."""
     from anymatch_warp.pipeline.ray_executor import MAX_IN_FLIGHT_PER_WORKER, RayExecutor
 

@@ -19,7 +19,7 @@ Structure (docs/SCALING.md):
 * Faults: a chunk whose actor dies (killed, out of memory, node lost) is requeued and redone
   on a restarted or other actor; only the chunks in flight on that actor are lost. A dead
   actor gets no work until a ``pid()`` probe answers from its restarted process (a call sent
-  while it restarts fails at once with ``ActorUnavailableError``, and would count against the
+  while it restarts fails, with ``ActorUnavailableError``, and would count against the
   chunk); one that is not back within ``RESTART_WAIT_S`` is given up and the others share
   its work (at once if Ray says it is dead for good); with none left the queue is recorded as
   failed, for a rerun to resume. A chunk
@@ -48,7 +48,7 @@ from anymatch_warp.errors import ConfigError
 from anymatch_warp.pipeline.writer import DISCARDED, FAILURES, MANIFEST, DatasetWriter
 
 MAX_IN_FLIGHT_PER_WORKER = 2
-RESTART_WAIT_S = 300.0  # a restart loads every backend (model weights): minutes on a busy node
+RESTART_WAIT_S = 300.0  # a restart loads every backend (model weights), which can take minutes
 PROBE_INTERVAL_S = 0.25
 
 
