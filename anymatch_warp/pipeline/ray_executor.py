@@ -238,8 +238,8 @@ class RayExecutor:
                         time.sleep(PROBE_INTERVAL_S)
                         probe(a)
                     else:
-                        logging.getLogger("anymatch_warp").warning(
-                            "ray worker %d is gone (%s); the others take its work", a,
+                        logging.getLogger("anymatch_warp").warning(  # its work goes to the others, if any
+                            "ray worker %d is gone (%s)", a,
                             "dead for good" if dead_for_good else f"not back within {RESTART_WAIT_S:g} s")
                 continue
             a, chunk = running.pop(ref)
