@@ -3,8 +3,8 @@
 Scene k (the same whatever N, size or run seed: it is drawn from ``default_rng([DEMO_SEED, k])``)
 is a room seen from a random camera: a back wall, a floor and one to three boxes standing on it,
 every face textured with one of scikit-image's bundled sample photographs. Each textured face
-is a planar grid mesh rendered into the scene camera by the project's own rasteriser
-(:func:`~anymatch_warp.stages.views.synthesize_views`): the photo is a "texture view" of a
+is a planar grid mesh rendered into the scene camera by the project's own rasteriser, all faces
+of a scene in one :func:`~anymatch_warp.stages.views.synthesize_views` call: the photo is a "texture view" of a
 fronto-parallel plane at depth d with intrinsics K_t, and a rigid pose carries that plane onto
 the face. The faces are composited by their rendered z-depth (nearest wins), so the scene's depth
 is the exact z-depth of the planes, and every pixel has a surface (the wall fills the background).
@@ -150,23 +150,31 @@ def render_demo_scene(index: int, size: int, *, device: Any = "auto") -> DemoSce
         raise ConfigError(f"demo scene: expected index >= 0 and size >= 2, got {index!r}, {size!r}")
     faces, f, R_cam = demo_scene_geometry(index)
     K = intrinsics_from_focal(f, size, size)
-    image = np.zeros((size, size, 3), np.uint8)
-    depth = np.full((size, size), np.inf, np.float32)
-    for centre, u, v, name in faces:
-        tex = _fit_texture(_texture(name), float(np.linalg.norm(u) / np.linalg.norm(v)))
+    T_cam = np.eye(4)
+    T_cam[:3, :3] = R_cam.T  # camera rotated by R_cam in the world: X_cam = R_camᵀ X_world
+    textures = [_fit_texture(_texture(name), float(np.linalg.norm(u) / np.linalg.norm(v))) for _, u, v, name in faces]
+    # All faces in one call: each texture view is padded to the largest texture with depth 0 (no
+    # value), so the padding's cells are culled and every face renders the triangles it has alone.
+    h_max, w_max = max(t.shape[0] for t in textures), max(t.shape[1] for t in textures)
+    n = len(faces)
+    images = np.zeros((n, h_max, w_max, 3), np.uint8)
+    depths = np.zeros((n, h_max, w_max), np.float32)
+    K_t, T = np.zeros((n, 3, 3)), np.zeros((n, 4, 4))
+    for k, ((centre, u, v, _), tex) in enumerate(zip(faces, textures)):
         h, w = tex.shape[:2]
         # Texture plane at depth d = |u| with fx = fy = w - 1: its w texels span exactly |u|, and
         # its height (h - 1)/(w - 1)·|u| matches |v| up to the crop's rounding (a rigid map needs fx = fy).
         d = float(np.linalg.norm(u))
-        K_t = np.array([[w - 1.0, 0, (w - 1) / 2], [0, w - 1.0, (h - 1) / 2], [0, 0, 1]])
-        T_world = _face_pose(centre, u, v, d)
-        T_cam = np.eye(4)
-        T_cam[:3, :3] = R_cam.T  # camera rotated by R_cam in the world: X_cam = R_camᵀ X_world
-        T = T_cam @ T_world
-        r = synthesize_views(tex, np.full((1, h, w), d, np.float32), K_t, K, T, size1=(size, size),
-                             device=device).view(0)
-        nearer = r.valid1 & (r.depth1 > 0) & (r.depth1 < depth)
-        image[nearer] = r.image1[nearer]
-        depth[nearer] = r.depth1[nearer]
-    depth[~np.isfinite(depth)] = 0.0
+        images[k, :h, :w], depths[k, :h, :w] = tex, d
+        K_t[k] = [[w - 1.0, 0, (w - 1) / 2], [0, w - 1.0, (h - 1) / 2], [0, 0, 1]]
+        T[k] = T_cam @ _face_pose(centre, u, v, d)
+    r = synthesize_views(images, depths, K_t, np.broadcast_to(K, (n, 3, 3)), T, size1=(size, size), device=device)
+    # the faces composited by their rendered z-depth: the nearest wins, the earlier face on a tie
+    z = np.where(r.valid1 & (r.depth1 > 0), r.depth1, np.inf)
+    nearest = np.argmin(z, axis=0)[None]
+    depth = np.take_along_axis(z, nearest, axis=0)[0]
+    covered = np.isfinite(depth)
+    image = np.take_along_axis(r.image1, nearest[..., None], axis=0)[0]
+    image = np.where(covered[..., None], image, 0).astype(np.uint8)
+    depth = np.where(covered, depth, 0.0).astype(np.float32)
     return DemoScene(demo_keys(index + 1)[index], image, depth, K)
