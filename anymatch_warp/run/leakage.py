@@ -29,8 +29,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from anymatch_warp.data.codec import read_pair
 from anymatch_warp.data.format import MANIFEST, read_manifest
-from anymatch_warp.data.writer import read_png
+from anymatch_warp.data.shards import SHARDS_DIR, is_shard_layout
 from anymatch_warp.errors import InputError, ShapeError
 from anymatch_warp.hashing import file_sha256
 from anymatch_warp.stages.sources import find_inputs, read_image
@@ -216,11 +217,13 @@ def split_images(location: str | Path, *, max_pixels: int = 100_000_000) -> tupl
             if sample in seen or "image0" not in row.get("files", {}):
                 continue
             seen.add(sample)
-            path = loc / row["files"]["image0"]
+            # in the shard layout, files name members of a shard: read_pair finds them
+            path = (loc / SHARDS_DIR / f"{row['pair_id']}.image0.png" if is_shard_layout(loc)
+                    else loc / row["files"]["image0"])
             try:
-                out.append(HashedImage(sample, str(path), phash(read_png(path))))
-            except OSError as exc:
-                failures.append(InputError(path, str(exc)))
+                out.append(HashedImage(sample, str(path), phash(read_pair(loc, row, ["image0"])["image0"])))
+            except InputError as exc:
+                failures.append(exc)
         return out, failures
     items, failures = find_inputs(loc, rgbd=False)
     for it in items:

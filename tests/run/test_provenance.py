@@ -130,6 +130,11 @@ def test_leakage_between_folders_and_a_dataset(tmp_path):
     assert sorted(row["sample_id"] for row in read_manifest(tmp_path / "ds2")) == ["coffee", "rocket"]
     r = invoke("leakage", split_a, tmp_path / "ds2")
     assert r.exit_code == 0 and "0 collisions" in r.output
+    # a shard-layout dataset: its image0 members are read from the shards
+    r = invoke("render", split_b, tmp_path / "ds3", *TINY, "--size", "64", "--output.layout", "shards")
+    assert r.exit_code == 0, r.output
+    r = invoke("leakage", split_a, tmp_path / "ds3")
+    assert r.exit_code == 1 and "1 collisions" in r.output and "x/copy" in r.output and "skipped" not in r.output
     assert find_collisions([HashedImage("a", "a", 0)], [HashedImage("b", "b", 2**64 - 1)],
                            threshold=64)[0].distance == 64
     assert find_collisions([], [HashedImage("b", "b", 1)]) == []
