@@ -50,3 +50,50 @@ def sorted_rows(out: Path, name: str = "manifest.jsonl") -> list[str]:
     from anymatch_warp.data.format import read_rows
 
     return sorted(json.dumps(r, sort_keys=True) for r in read_rows(out / name, repair=False))
+
+
+def save_tiny_sd2_inpainting(folder: Path) -> Path:
+    """A Stable Diffusion inpainting pipeline of the SD2 layout (9-channel UNet, VAE, CLIP text
+    encoder and tokenizer, DDIM), tiny and random (seeded), saved by diffusers (safetensors) into
+    ``folder / "sd2"``; returns that folder. Needs diffusers and transformers."""
+    import torch
+    from diffusers import AutoencoderKL, DDIMScheduler, StableDiffusionInpaintPipeline, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    torch.manual_seed(0)
+    unet = UNet2DConditionModel(
+        block_out_channels=(32, 64), layers_per_block=1, sample_size=16, in_channels=9, out_channels=4,
+        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"), up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
+        cross_attention_dim=32, attention_head_dim=(2, 4), norm_num_groups=8)
+    vae = AutoencoderKL(block_out_channels=[32, 64], in_channels=3, out_channels=3, latent_channels=4,
+                        norm_num_groups=8, down_block_types=["DownEncoderBlock2D"] * 2,
+                        up_block_types=["UpDecoderBlock2D"] * 2)
+    text = CLIPTextModel(CLIPTextConfig(bos_token_id=0, eos_token_id=1, pad_token_id=1, hidden_size=32,
+                                        intermediate_size=37, num_attention_heads=4, num_hidden_layers=2,
+                                        vocab_size=100, max_position_embeddings=77, projection_dim=32))
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    vocab.update({c + "</w>": 2 + i for i, c in enumerate("abcdefghijklmnopqrstuvwxyz")})
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    tokenizer = CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=77)
+    scheduler = DDIMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False,
+                              set_alpha_to_one=False, steps_offset=1)
+    pipe = StableDiffusionInpaintPipeline(vae=vae, text_encoder=text, tokenizer=tokenizer, unet=unet,
+                                          scheduler=scheduler, safety_checker=None, feature_extractor=None,
+                                          requires_safety_checker=False)
+    pipe.save_pretrained(folder / "sd2")
+    return folder / "sd2"
+
+
+def export_onnx(module, args: tuple, names: list[str], path: Path, dynamic: dict | None = None) -> Path:
+    """``module`` exported to ONNX at ``path`` by torch's TorchScript exporter (warnings muted):
+    inputs named ``names``, the output ``"out"``, ``dynamic`` as torch's ``dynamic_axes``."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, str(path), input_names=names, output_names=["out"], dynamic_axes=dynamic,
+                          dynamo=False)
+    return path

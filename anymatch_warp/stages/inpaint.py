@@ -21,21 +21,33 @@ Backends (``InpaintConfig.backend``):
   ``radius`` px.
 - ``"lama"``: a LaMa ONNX export from a local file or a hub reference
   ``hf:ORG/NAME[@REV][:FILE]``. The layout is read from the session's inputs: two inputs (image
-  [1, 3, H, W] in [0, 1], mask [1, 1, H, W] with 1 = hole; the mask input is the one whose name
-  contains "mask", else the one with 1 channel) or one input [1, 4, H, W]
+  [N, 3, H, W] in [0, 1], mask [N, 1, H, W] with 1 = hole; the mask input is the one whose name
+  contains "mask", else the one with 1 channel) or one input [N, 4, H, W]
   (RGB in [0, 1] with the hole zeroed, then the mask). A graph with a fixed H×W (e.g. 512×512) gets
   the view resized to it (image area/linear, mask nearest) and its output resized back
   (linear); a dynamic graph gets the view reflect-padded to a multiple of 32 and the output
-  cropped. The output [1, 3, H, W] is divided by ``lama_output_max`` (None: 255 for the
+  cropped. The output [N, 3, H, W] is divided by ``lama_output_max`` (None: 255 for the
   two-input layout, whose common exports scale by 255 inside the graph; 1 for the 4-channel one).
+  The batch dimension N: dynamic (the views of one ``fill_many`` call in one run) or 1 (one run
+  per view, as many exports have it).
 - ``"sd2"``: Stable Diffusion 2 inpainting through diffusers (optional extra) from a local model
   directory or a hub reference ``hf:ORG/NAME[@REV]`` in the Hugging Face cache,
   ``local_files_only=True`` and safetensors weights only; a pipeline naming components outside
-  diffusers/transformers is refused; mask white = repaint; sizes rounded to multiples of 8.
+  diffusers/transformers is refused; mask white = repaint; sizes rounded to multiples of 8. The
+  views of one ``fill_many`` call are one pipeline call, each view's noise from its own generator
+  seeded by its seed.
+
+The network backends (LaMa, SD2) fill many views in one call (``fill_many``), and a network's
+output may change in its last bits with the batch it is computed in (other kernels for another
+batch, on a GPU above all). So the batch is the caller's choice and part of the result's
+definition: :func:`inpaint` hands the backend all its views that have holes in one call, and the
+render job calls it once per source image (that image's views), a group that does not depend on
+the job's batch size or workers.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Mapping, Protocol
@@ -132,7 +144,9 @@ class InpaintResult:
 
 
 class Inpainter(Protocol):
-    """Fills one view: ``name`` is recorded with the result."""
+    """Fills one view: ``name`` is recorded with the result. A network backend also has
+    ``fill_many(images, masks, seeds)``, the same for (N, H, W, 3) / (N, H, W) / (N,) in one call
+    (see the module docstring for the batch it sees)."""
 
     name: str
 
@@ -192,8 +206,24 @@ class HarmonicInpainter:
         return self.fill_batch(np.asarray(image)[None], np.asarray(mask)[None]).numpy()[0]
 
 
+def _many_inputs(name: str, images: Any, masks: Any, seeds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``fill_many``'s arguments checked: (N, H, W, 3) uint8, (N, H, W) bool, (N,) int."""
+    images, masks, seeds = np.asarray(images), np.asarray(masks), np.asarray(seeds)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ShapeError(f"{name} images", "(N, H, W, 3) uint8", f"{images.shape} {images.dtype}")
+    if masks.shape != images.shape[:3] or masks.dtype != np.bool_:
+        raise ShapeError(f"{name} masks", f"{images.shape[:3]} bool", f"{masks.shape} {masks.dtype}")
+    if seeds.shape != images.shape[:1]:
+        raise ShapeError(f"{name} seeds", f"({images.shape[0]},)", seeds.shape)
+    return images, masks, seeds
+
+
 class LamaInpainter:
-    """A LaMa ONNX export in either input layout (see the module docstring)."""
+    """A LaMa ONNX export in either input layout (see the module docstring).
+
+    ``batched``: the graph's batch dimension is dynamic, so ``fill_many`` runs its N views in one
+    ``session.run``; else (a batch of 1) it runs them one by one.
+    """
 
     def __init__(self, path: str | Path, *, device: Any = "auto", output_max: float | None = None):
         self.path, label, _ = local_weights(path, LAMA_WEIGHTS)
@@ -217,6 +247,11 @@ class LamaInpainter:
             self.image_name, self.mask_name, self.layout = inputs[0].name, None, "rgbm"
         h, w = shapes[0][2], shapes[0][3]
         self.fixed = (h, w) if isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0 else None
+        fixed_batch = [s[0] for s in shapes if isinstance(s[0], int) and s[0] > 0]
+        if any(b != 1 for b in fixed_batch):
+            raise ModelError(self.path, f"batch dimension fixed at {max(fixed_batch)}: a LaMa export takes a batch "
+                                        "of 1 or a dynamic one")
+        self.batched = not fixed_batch
         self.output_max = float(output_max if output_max is not None
                                 else (255.0 if self.layout == "image+mask" else 1.0))
         self.name = f"lama:{label}"
@@ -235,26 +270,50 @@ class LamaInpainter:
         m = np.pad(mask, ((0, ph), (0, pw))) if ph or pw else mask
         return im, m
 
-    def __call__(self, image, mask, seed):
-        h, w = mask.shape
-        im, m = self._fit(image, mask)
-        x = im.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
-        mk = m.astype(np.float32)[None, None]
-        if self.layout == "image+mask":
-            feeds = {self.image_name: x, self.mask_name: mk}
-        else:
-            feeds = {self.image_name: np.concatenate([x * (1.0 - mk), mk], axis=1)}
+    def _run(self, feeds: dict[str, np.ndarray], n: int, fitted: tuple[int, int]) -> np.ndarray:
         try:
             y = np.asarray(self.session.run(None, feeds)[0], np.float32)
         except Exception as exc:
             raise ModelError(self.path, f"inference failed ({one_line_reason(exc)})") from None
-        if y.shape != (1, 3) + m.shape:
-            raise ModelError(self.path, f"output shape {y.shape}, expected {(1, 3) + m.shape}")
-        out = np.clip(y[0].transpose(1, 2, 0) * (255.0 / self.output_max), 0, 255)
+        if y.shape != (n, 3) + fitted:
+            raise ModelError(self.path, f"output shape {y.shape}, expected {(n, 3) + fitted}")
+        return y
+
+    def fill_many(self, images: np.ndarray, masks: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """Fill N views of one size: one ``session.run`` when ``batched``, else one per view.
+
+        Args:
+            images: (N, H, W, 3) uint8 RGB.
+            masks: (N, H, W) bool, True = fill.
+            seeds: (N,) int (unused: LaMa is deterministic).
+
+        Returns:
+            (N, H, W, 3) uint8 RGB, the network's output everywhere (pasted back by :func:`inpaint`).
+        """
+        images, masks, _ = _many_inputs(self.name, images, masks, seeds)
+        n, h, w = masks.shape
+        fitted = [self._fit(im, m) for im, m in zip(images, masks)]
+        x = np.stack([im for im, _ in fitted]).astype(np.float32).transpose(0, 3, 1, 2) / 255.0
+        mk = np.stack([m for _, m in fitted]).astype(np.float32)[:, None]
+        if self.layout == "image+mask":
+            feeds = {self.image_name: x, self.mask_name: mk}
+        else:
+            feeds = {self.image_name: np.concatenate([x * (1.0 - mk), mk], axis=1)}
+        size = mk.shape[2:]
+        if self.batched:
+            y = self._run(feeds, n, size)
+        else:
+            y = np.concatenate([self._run({k: a[j : j + 1] for k, a in feeds.items()}, 1, size) for j in range(n)])
+        out = np.clip(y.transpose(0, 2, 3, 1) * (255.0 / self.output_max), 0, 255)
         out = np.rint(out).astype(np.uint8)
         if self.fixed is not None:
-            return cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR) if out.shape[:2] != (h, w) else out
-        return np.ascontiguousarray(out[:h, :w])
+            if out.shape[1:3] == (h, w):
+                return out
+            return np.stack([cv2.resize(o, (w, h), interpolation=cv2.INTER_LINEAR) for o in out])
+        return np.ascontiguousarray(out[:, :h, :w])
+
+    def __call__(self, image, mask, seed):
+        return self.fill_many(np.asarray(image)[None], np.asarray(mask)[None], np.array([seed]))[0]
 
 
 class Sd2Inpainter:
@@ -304,25 +363,45 @@ class Sd2Inpainter:
         self.pipe = pipe.to(self.device)
         self.prompt, self.steps, self.guidance = prompt, int(steps), float(guidance)
         self.name = f"sd2:{label}"
+        # the pipeline's scheduler holds the state of the call in progress: one call at a time
+        self._lock = threading.Lock()
 
-    def __call__(self, image, mask, seed):
+    def fill_many(self, images: np.ndarray, masks: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """Fill N views of one size in one pipeline call, view j's noise from its own
+        ``torch.Generator`` seeded by ``seeds[j]`` (float16 on CUDA).
+
+        Args:
+            images: (N, H, W, 3) uint8 RGB.
+            masks: (N, H, W) bool, True = repaint.
+            seeds: (N,) int noise seeds.
+
+        Returns:
+            (N, H, W, 3) uint8 RGB, the pipeline's output resized back to H×W where the sizes were
+            rounded to multiples of 8.
+        """
         from PIL import Image
 
-        h, w = mask.shape
+        images, masks, seeds = _many_inputs(self.name, images, masks, seeds)
+        n, h, w = masks.shape
         th, tw = max(8, round(h / 8) * 8), max(8, round(w / 8) * 8)  # latents are 1/8 size
-        generator = self._torch.Generator(device=self.device).manual_seed(int(seed))
-        result = self.pipe(
-            prompt=self.prompt,
-            image=Image.fromarray(image),
-            mask_image=Image.fromarray(mask.astype(np.uint8) * 255),  # white = repaint
-            height=th,
-            width=tw,
-            num_inference_steps=self.steps,
-            guidance_scale=self.guidance,
-            generator=generator,
-        ).images[0]
-        out = np.asarray(result.convert("RGB"))
-        return out if out.shape[:2] == (h, w) else cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR)
+        generators = [self._torch.Generator(device=self.device).manual_seed(int(s)) for s in seeds]
+        with self._lock:
+            results = self.pipe(
+                prompt=[self.prompt] * n,
+                image=[Image.fromarray(im) for im in images],
+                mask_image=[Image.fromarray(m.astype(np.uint8) * 255) for m in masks],  # white = repaint
+                height=th,
+                width=tw,
+                num_inference_steps=self.steps,
+                guidance_scale=self.guidance,
+                generator=generators,
+            ).images
+        outs = [np.asarray(r.convert("RGB")) for r in results]
+        return np.stack([o if o.shape[:2] == (h, w) else cv2.resize(o, (w, h), interpolation=cv2.INTER_LINEAR)
+                         for o in outs])
+
+    def __call__(self, image, mask, seed):
+        return self.fill_many(np.asarray(image)[None], np.asarray(mask)[None], np.array([seed]))[0]
 
 
 def make_inpainter(config: InpaintConfig) -> Inpainter:
@@ -352,6 +431,10 @@ def inpaint(
 
     Returns:
         InpaintResult: filled views, bit-identical to ``images`` outside the dilated holes.
+
+    A network backend (``fill_many``) gets every view with holes in one call, so its output may
+    depend on which views come together: callers that need the same bits whatever their own
+    batching pass a fixed group (the render job: the views of one source image).
     """
     images, holes = np.asarray(images), np.asarray(holes)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
@@ -365,12 +448,16 @@ def inpaint(
     if hasattr(inpainter, "fill_batch"):
         return _inpaint_on_device(images, holes, inpainter, int(dilate))
     masks = dilate_holes(holes, int(dilate))
+    seeds = np.arange(images.shape[0]) if seeds is None else np.asarray(seeds)
+    todo = [i for i in range(images.shape[0]) if masks[i].any()]
+    if hasattr(inpainter, "fill_many"):
+        fills = np.asarray(inpainter.fill_many(images[todo], masks[todo], seeds[todo])) if todo else []
+        if len(fills) != len(todo):
+            raise ShapeError(f"{inpainter.name} output", f"{len(todo)} views", f"{len(fills)}")
+    else:
+        fills = (np.asarray(inpainter(images[i], masks[i], int(seeds[i]))) for i in todo)
     out = images.copy()
-    for i in range(images.shape[0]):
-        if not masks[i].any():
-            continue
-        seed = int(seeds[i]) if seeds is not None else i
-        filled = np.asarray(inpainter(images[i], masks[i], seed))
+    for i, filled in zip(todo, fills):
         if filled.shape != images.shape[1:] or filled.dtype != np.uint8:
             raise ShapeError(f"{inpainter.name} output", f"{images.shape[1:]} uint8", f"{filled.shape} {filled.dtype}")
         out[i][masks[i]] = filled[masks[i]]  # paste back: only hole pixels come from the model

@@ -29,6 +29,7 @@ from anymatch_warp.models.hub import (
     file_kind,
     parse_hub_ref,
 )
+from tests.helpers import save_tiny_sd2_inpainting
 
 LFS_SUFFIXES = (".safetensors", ".onnx", ".pt", ".pth", ".ckpt", ".bin")
 COMMIT_A = "a" * 40
@@ -520,34 +521,9 @@ def test_sd2_inpainting_pipeline_by_hub_id(cache, tmp_path):
     """A Stable Diffusion inpainting pipeline of the SD2 layout (9-channel UNet, VAE, CLIP text
     encoder and tokenizer, DDIM), tiny and random, saved by diffusers and loaded by hub id."""
     pytest.importorskip("diffusers")
-    import torch
-    from diffusers import AutoencoderKL, DDIMScheduler, StableDiffusionInpaintPipeline, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
-
     from anymatch_warp.stages.inpaint import InpaintConfig, inpaint, make_inpainter
 
-    torch.manual_seed(0)
-    unet = UNet2DConditionModel(
-        block_out_channels=(32, 64), layers_per_block=1, sample_size=16, in_channels=9, out_channels=4,
-        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"), up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
-        cross_attention_dim=32, attention_head_dim=(2, 4), norm_num_groups=8)
-    vae = AutoencoderKL(block_out_channels=[32, 64], in_channels=3, out_channels=3, latent_channels=4,
-                        norm_num_groups=8, down_block_types=["DownEncoderBlock2D"] * 2,
-                        up_block_types=["UpDecoderBlock2D"] * 2)
-    text = CLIPTextModel(CLIPTextConfig(bos_token_id=0, eos_token_id=1, pad_token_id=1, hidden_size=32,
-                                        intermediate_size=37, num_attention_heads=4, num_hidden_layers=2,
-                                        vocab_size=100, max_position_embeddings=77, projection_dim=32))
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    vocab.update({c + "</w>": 2 + i for i, c in enumerate("abcdefghijklmnopqrstuvwxyz")})
-    (tmp_path / "vocab.json").write_text(json.dumps(vocab))
-    (tmp_path / "merges.txt").write_text("#version: 0.2\n")
-    tokenizer = CLIPTokenizer(str(tmp_path / "vocab.json"), str(tmp_path / "merges.txt"), model_max_length=77)
-    scheduler = DDIMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False,
-                              set_alpha_to_one=False, steps_offset=1)
-    pipe = StableDiffusionInpaintPipeline(vae=vae, text_encoder=text, tokenizer=tokenizer, unet=unet,
-                                          scheduler=scheduler, safety_checker=None, feature_extractor=None,
-                                          requires_safety_checker=False)
-    pipe.save_pretrained(tmp_path / "sd2")
+    save_tiny_sd2_inpainting(tmp_path)
     put_repo(cache, "tiny/sd2-inpainting", folder_files(tmp_path / "sd2"), licence="openrail++")
     m = cached_model("hf:tiny/sd2-inpainting", hub.DIFFUSERS)
     assert m.licence == "OpenRAIL++" and {"unet/diffusion_pytorch_model.safetensors", "model_index.json"} <= {

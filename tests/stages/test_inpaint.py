@@ -1,7 +1,7 @@
-"""The inpainting stage: OpenCV on a real photo, LaMa ONNX in both layouts, SD2's missing-extra error."""
+"""The inpainting stage: OpenCV on a real photo, LaMa ONNX in both layouts and batches, SD2 batched on a
+tiny random pipeline, SD2's missing-extra error."""
 
 import sys
-import warnings
 
 import cv2
 import numpy as np
@@ -13,6 +13,7 @@ from skimage import data
 
 from anymatch_warp.errors import ConfigError, ModelError, ShapeError
 from anymatch_warp.stages.inpaint import InpaintConfig, dilate_holes, inpaint, make_inpainter
+from tests.helpers import export_onnx, save_tiny_sd2_inpainting
 
 
 @pytest.fixture(scope="module")
@@ -101,16 +102,8 @@ class _FourChannelLama(torch.nn.Module):
         return x[:, :3] + 0.25 * x[:, 3:4]
 
 
-def _export(module, args, names, path, dynamic=None):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(path), input_names=names, output_names=["out"], dynamic_axes=dynamic,
-                          dynamo=False)
-    return path
-
-
 def test_lama_two_input_fixed_512_style(tmp_path, photo):
-    path = _export(_TwoInputLama(), (torch.zeros(1, 1, 64, 64), torch.zeros(1, 3, 64, 64)), ["mask", "image"],
+    path = export_onnx(_TwoInputLama(), (torch.zeros(1, 1, 64, 64), torch.zeros(1, 3, 64, 64)), ["mask", "image"],
                    tmp_path / "lama2.onnx")
     inpainter = make_inpainter(InpaintConfig(backend="lama", weights=str(path), device="cpu"))
     assert inpainter.layout == "image+mask" and inpainter.fixed == (64, 64)
@@ -124,7 +117,7 @@ def test_lama_two_input_fixed_512_style(tmp_path, photo):
 
 
 def test_lama_single_four_channel_dynamic(tmp_path, photo):
-    path = _export(_FourChannelLama(), (torch.zeros(1, 4, 64, 64),), ["input"], tmp_path / "lama4.onnx",
+    path = export_onnx(_FourChannelLama(), (torch.zeros(1, 4, 64, 64),), ["input"], tmp_path / "lama4.onnx",
                    dynamic={"input": {2: "h", 3: "w"}, "out": {2: "h", 3: "w"}})
     inpainter = make_inpainter(InpaintConfig(backend="lama", weights=str(path), device="cpu"))
     assert inpainter.layout == "rgbm" and inpainter.fixed is None
@@ -133,6 +126,89 @@ def test_lama_single_four_channel_dynamic(tmp_path, photo):
     m = result.masks[0]
     assert (result.images[0][m] == 64).all()  # rint(0.25 · 255), no resizing anywhere
     assert np.array_equal(result.images[0][~m], rendered[0][~m])
+
+
+class _CountingSession:
+    """An onnxruntime session that records the batch size of every ``run``."""
+
+    def __init__(self, session):
+        self.session, self.batches = session, []
+
+    def __getattr__(self, name):
+        return getattr(self.session, name)
+
+    def run(self, outputs, feeds):
+        self.batches.append({name: x.shape[0] for name, x in feeds.items()})
+        return self.session.run(outputs, feeds)
+
+
+def _views(photo, rng, n):
+    """n views of the photo (crops 40×44, shifted) with random disc holes."""
+    images = np.stack([photo[4 * j : 4 * j + 40, 2 * j : 2 * j + 44] for j in range(n)])
+    holes = np.stack([_rendered_with_hole(im, cy=int(rng.integers(8, 32)), cx=int(rng.integers(8, 36)),
+                                          r=int(rng.integers(3, 8)))[1][0] for im in images])
+    return images, holes
+
+
+NCHW_BATCH = {0: "n"}
+NCHW_DYNAMIC = {0: "n", 2: "h", 3: "w"}
+
+
+@pytest.mark.parametrize("layout", ["image+mask", "rgbm"])
+def test_lama_fill_many_is_one_run_on_a_dynamic_batch_and_equals_the_views_alone(tmp_path, photo, rng, layout):
+    """Fixed 64×64 (two inputs, resized) or dynamic H×W (4 channels, padded), batch dynamic: the
+    N views are one ``session.run`` and give the bytes of the views one by one (the math of these
+    exports is per view, so on the CPU the bits do not depend on the batch)."""
+    if layout == "image+mask":
+        path = export_onnx(_TwoInputLama(), (torch.zeros(2, 1, 64, 64), torch.zeros(2, 3, 64, 64)), ["mask", "image"],
+                           tmp_path / "lama.onnx", {"mask": NCHW_BATCH, "image": NCHW_BATCH, "out": NCHW_BATCH})
+    else:
+        path = export_onnx(_FourChannelLama(), (torch.zeros(2, 4, 64, 64),), ["input"], tmp_path / "lama.onnx",
+                           {"input": NCHW_DYNAMIC, "out": NCHW_DYNAMIC})
+    lama = make_inpainter(InpaintConfig(backend="lama", weights=str(path), device="cpu"))
+    assert lama.layout == layout and lama.batched
+    lama.session = _CountingSession(lama.session)
+    images, holes = _views(photo, rng, 3)
+    many = lama.fill_many(images, holes, np.array([5, 6, 7]))
+    assert many.shape == images.shape and many.dtype == np.uint8
+    assert lama.session.batches == [dict.fromkeys(lama.session.batches[0], 3)]
+    alone = np.stack([lama(im, h, 0) for im, h in zip(images, holes)])
+    assert lama.session.batches[1:] == [dict.fromkeys(lama.session.batches[0], 1)] * 3
+    assert np.array_equal(many, alone)
+    # inpaint: the views with holes in one call, pasted back
+    holes[1] = False
+    lama.session.batches.clear()
+    result = inpaint(images, holes, lama, dilate=1)
+    assert lama.session.batches == [dict.fromkeys(lama.session.batches[0], 2)]
+    assert np.array_equal(result.images[1], images[1])
+    for j in (0, 2):
+        m = result.masks[j]
+        assert np.array_equal(result.images[j][m], lama(images[j], m, 0)[m])
+        assert np.array_equal(result.images[j][~m], images[j][~m])
+
+
+def test_lama_fixed_batch_of_one_runs_view_by_view(tmp_path, photo, rng):
+    path = export_onnx(_FourChannelLama(), (torch.zeros(1, 4, 64, 64),), ["input"], tmp_path / "lama.onnx",
+                       {"input": {2: "h", 3: "w"}, "out": {2: "h", 3: "w"}})
+    lama = make_inpainter(InpaintConfig(backend="lama", weights=str(path), device="cpu"))
+    assert not lama.batched
+    lama.session = _CountingSession(lama.session)
+    images, holes = _views(photo, rng, 3)
+    many = lama.fill_many(images, holes, np.zeros(3, int))
+    assert lama.session.batches == [{"input": 1}] * 3
+    for im, h, out in zip(images, holes, many):
+        assert (out[h] == 64).all() and np.array_equal(out[~h], im[~h])  # rint(0.25 · 255) in the hole
+    with pytest.raises(ShapeError, match="seeds"):
+        lama.fill_many(images, holes, np.zeros(2, int))
+    with pytest.raises(ShapeError, match="masks"):
+        lama.fill_many(images, holes.astype(np.uint8), np.zeros(3, int))
+
+
+def test_lama_with_a_batch_fixed_above_one_is_refused(tmp_path):
+    path = export_onnx(_FourChannelLama(), (torch.zeros(2, 4, 64, 64),), ["input"], tmp_path / "lama.onnx")
+    with pytest.raises(ModelError, match="batch dimension fixed at") as e:
+        make_inpainter(InpaintConfig(backend="lama", weights=str(path), device="cpu"))
+    assert "lama.onnx" in str(e.value) and "\n" not in str(e.value)
 
 
 def _graph(path, inputs):
@@ -169,6 +245,43 @@ def test_sd2_without_diffusers_is_one_clear_line(tmp_path, monkeypatch):
     with pytest.raises(ModelError, match="needs diffusers") as e:
         make_inpainter(InpaintConfig(backend="sd2", weights=str(tmp_path / "sd2-inpainting")))
     assert "sd2-inpainting" in str(e.value) and "\n" not in str(e.value)
+
+
+class _RecordingPipe:
+    """Passes calls through to a diffusers pipeline, keeping their arguments."""
+
+    def __init__(self, pipe):
+        self.pipe, self.calls = pipe, []
+
+    def __call__(self, **kwargs):
+        self.calls.append(kwargs)
+        return self.pipe(**kwargs)
+
+
+def test_sd2_fill_many_is_one_pipeline_call_with_a_generator_per_view(tmp_path, photo, rng):
+    """A tiny random SD2 inpainting pipeline (diffusers, CPU, float32): N views in one call, each
+    view's noise from a generator seeded by its seed, so a view's output follows its own seed only
+    and is the one it gets alone up to the last bits of the batched networks."""
+    pytest.importorskip("diffusers")
+    from anymatch_warp.stages.inpaint import Sd2Inpainter
+
+    sd = Sd2Inpainter(save_tiny_sd2_inpainting(tmp_path), device="cpu", steps=2, prompt="a photo")
+    sd.pipe = _RecordingPipe(sd.pipe)
+    images, holes = _views(photo, rng, 3)  # 40×44: rounded to 40×48 for the latents, resized back
+    seeds = np.array([3, 4, 5])
+    many = sd.fill_many(images, holes, seeds)
+    assert many.shape == images.shape and many.dtype == np.uint8
+    (call,) = sd.pipe.calls
+    assert call["prompt"] == ["a photo"] * 3 and len(call["image"]) == len(call["mask_image"]) == 3
+    assert (call["height"], call["width"]) == (40, 48)
+    assert [g.initial_seed() for g in call["generator"]] == [3, 4, 5]
+    assert np.array_equal(sd.fill_many(images, holes, seeds), many)  # the same bytes again
+    other = sd.fill_many(images, holes, np.array([9, 4, 5]))
+    assert not np.array_equal(other[0], many[0]) and np.array_equal(other[1:], many[1:])
+    alone = np.stack([sd(im, h, s) for im, h, s in zip(images, holes, seeds)])
+    assert len(sd.pipe.calls) == 6 and all(len(c["generator"]) == 1 for c in sd.pipe.calls[3:])
+    assert np.abs(alone.astype(int) - many).max() <= 2  # another seed's noise would differ by far more
+    assert np.abs(other[0].astype(int) - many[0]).max() > 20
 
 
 def test_bad_inputs_and_config(photo):
