@@ -14,7 +14,9 @@ stage one call for the whole batch, in this order:
    and K differ), events (per image, homography source; per view for ``mesh``; one simulator
    call in the pool, overlapping with the stages after it).
 6. inpaint: the holes of view 1, dilated by ``inpaint.dilate`` (``inpaint.inpaint_batch``: one
-   device call for the harmonic fill; other backends fill the views one by one in the pool).
+   device call for the harmonic fill; a network backend (LaMa, SD2) one ``fill_many`` call per
+   source image, on all of its views in the overlap range, the images in parallel in the pool;
+   OpenCV the views one by one in the pool).
 7. SGCV: the matcher on (image0, inpainted image1), PCK@τ ≥ η keeps the pair: one ``sgcv_batch``
    call for a batched matcher (kornia-sift), per pair in the pool for the others (SIFT).
 8. writer: atomic per-pair folders + manifest rows (``writer.DatasetWriter``), in the pool; with
@@ -32,9 +34,10 @@ The options: ``RenderConfig`` (``run/config.py``), a section per stage.
 Randomness: every image draws from its own generator ``default_rng([seed, stable_hash(key)])``
 in a fixed order (view parameters, then events, then inpainting seeds), and every batched stage
 computes each view as it would alone, so the dataset does not depend on batch size, worker count
-or order (on a given device). The exceptions are the backends' own: the ``kornia-sift`` matcher
-(its matches change in the last bits with its batch) and network backends (depth, normals, IR),
-which run on the whole batch and may give other bits in another batch.
+or order (on a given device). The network inpainters run per source image for that reason: the
+group a network computes is part of its result. The exceptions are the backends' own: the
+``kornia-sift`` matcher (its matches change in the last bits with its batch) and network backends
+(depth, normals, IR), which run on the whole batch and may give other bits in another batch.
 
 Where it runs: ``Renderer.start`` (discovery, the hub models fetched and verified (``model_refs``),
 ``exclude`` list, ``shard``, OUT, config.json),
@@ -576,14 +579,16 @@ class Renderer:
                                        renderer=renderer_for(self.device), **RENDER_SETTINGS)
             overlap0, overlap1 = to_numpy(s.views.overlap0), to_numpy(s.views.overlap1)
         c = _Computed(drawn, s, overlap0, overlap1)
+        in_range = [cfg.overlap_min <= float(o0) <= cfg.overlap_max and cfg.overlap_min <= float(o1) <= cfg.overlap_max
+                    for o0, o1 in zip(overlap0, overlap1)]  # per row i·n + v
         for i, d in enumerate(drawn):
             for v in d.todo:
-                o0, o1 = float(overlap0[i * n + v]), float(overlap1[i * n + v])
-                if cfg.overlap_min <= o0 <= cfg.overlap_max and cfg.overlap_min <= o1 <= cfg.overlap_max:
+                if in_range[i * n + v]:
                     c.pairs.append((i, v))
                 else:
                     c.discards.append({"pair_id": pair_id(d.p.work.key, v), "source": d.p.work.source,
-                                       "reason": "overlap", "overlap0": o0, "overlap1": o1, "pck": None})
+                                       "reason": "overlap", "overlap0": float(overlap0[i * n + v]),
+                                       "overlap1": float(overlap1[i * n + v]), "pck": None})
         if not c.pairs:
             return c
         c.rows = [i * n + v for i, v in c.pairs]
@@ -633,9 +638,13 @@ class Renderer:
                                                          backend=backends.normal).images
 
         at[0] = "inpaint"
-        seeds = np.array([drawn[i].inpaint_seeds[v] for i, v in c.pairs])
         with timed_stage(self.stats, "inpaint"):
-            filled, inpainted = self._inpaint(image1, ~valid1, seeds, backends, pool)
+            if hasattr(backends.inpainter, "fill_many"):
+                filled, inpainted = self._inpaint_per_image(c, in_range, backends, pool)
+            else:
+                seeds = np.array([drawn[i].inpaint_seeds[v] for i, v in c.pairs])
+                filled, inpainted = self._inpaint(image1, ~valid1, seeds, [[k] for k in range(len(c.pairs))],
+                                                  backends, pool)
         # the ground truth without the inpainted pixels: here for the whole batch on the device, or
         # per pair in the pool on the host (CPU work that the pool's threads share)
         c.masked = self.device_arrays or hasattr(backends.matcher, "match_batch")
@@ -675,10 +684,34 @@ class Renderer:
         return {index: (future, place) for group in groups
                 for future in [pool.submit(timed, group)] for place, index in enumerate(group)}
 
-    def _inpaint(self, images: Any, holes: Any, seeds: np.ndarray, backends: Backends,
+    def _inpaint_per_image(self, c: "_Computed", in_range: list[bool], backends: Backends,
+                           pool: ThreadPoolExecutor) -> tuple[Any, Any]:
+        """(filled images, inpainted masks) of the batch's pairs from a network backend
+        (``fill_many``): one call per source image on all of its views in the overlap range, the
+        ones an earlier run finished too. A network's bits may change with the batch it computes,
+        and this group is the same whatever the batch size, the workers, a failed batch redone
+        image by image or a resumed run."""
+        n, views = self.config.pairs_per_image, c.samples.views
+        images_with_pairs = sorted({i for i, _ in c.pairs})
+        fill_rows = [i * n + v for i in images_with_pairs for v in range(n) if in_range[i * n + v]]
+        groups = [[k for k, r in enumerate(fill_rows) if r // n == i] for i in images_with_pairs]
+        index: Any = np.asarray(fill_rows)
+        if is_torch(views.image1):
+            import torch
+
+            index = torch.as_tensor(fill_rows, device=views.image1.device)
+        seeds = np.array([c.drawn[r // n].inpaint_seeds[r % n] for r in fill_rows])
+        filled, masks = self._inpaint(views.image1[index], ~views.valid1[index], seeds, groups, backends, pool)
+        if fill_rows != c.rows:  # a resumed image: its finished views were filled for the group only
+            pick = [fill_rows.index(r) for r in c.rows]
+            filled, masks = filled[pick], masks[pick]
+        return filled, masks
+
+    def _inpaint(self, images: Any, holes: Any, seeds: np.ndarray, groups: list[list[int]], backends: Backends,
                  pool: ThreadPoolExecutor) -> tuple[Any, Any]:
-        """(filled images, inpainted masks) of the batch's views: one device call for a batched
-        backend, else the pool's threads fill the views one by one."""
+        """(filled images, inpainted masks) of ``images``: one device call for a batched backend
+        (``fill_batch``), else the pool's threads fill each group of indices in one
+        :func:`~anymatch_warp.stages.inpaint.inpaint` call."""
         from anymatch_warp.stages.inpaint import inpaint, inpaint_batch
 
         cfg, on = self.config.inpaint, images.device if is_torch(images) else None
@@ -689,10 +722,11 @@ class Renderer:
             filled, masks = res.images, res.masks
         else:
             images, holes = to_numpy(images), to_numpy(holes)
-            one = lambda k: inpaint(images[k : k + 1], holes[k : k + 1], backends.inpainter,  # noqa: E731
-                                    dilate=cfg.dilate, seeds=seeds[k : k + 1])
-            results = list(pool.map(one, range(len(images))))
-            filled, masks = np.concatenate([r.images for r in results]), np.concatenate([r.masks for r in results])
+            one = lambda g: inpaint(images[g], holes[g], backends.inpainter,  # noqa: E731
+                                    dilate=cfg.dilate, seeds=seeds[g])
+            filled, masks = np.empty_like(images), np.empty_like(holes)
+            for g, r in zip(groups, pool.map(one, groups)):
+                filled[g], masks[g] = r.images, r.masks
         if on is not None and not is_torch(filled):  # back where the batch's other arrays are
             import torch
 

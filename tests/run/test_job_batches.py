@@ -1,16 +1,18 @@
 """The render job's batched engine (run/job.py): the same bytes whatever the batch size, the
-number of threads and where the batch's arrays live, and bad input in one image of a batch
-failing that image only."""
+number of threads and where the batch's arrays live (a network inpainter too, per source image,
+and on resume), and bad input in one image of a batch failing that image only."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from anymatch_warp.run import job as job_module
 from anymatch_warp.run.job import RenderConfig, Renderer
 from anymatch_warp.stages.inpaint import masked_ground_truth
-from tests.helpers import file_contents, sorted_rows
+from tests.helpers import export_onnx, file_contents, sorted_rows
 
 N_DEMO = 6
 
@@ -71,6 +73,68 @@ def test_mesh_events_and_opencv_inpainting_the_same_bytes_in_batches(tmp_path):
     same_dataset(tmp_path / "a", tmp_path / "c")
 
 
+class _BatchMeanLama(torch.nn.Module):
+    """A 4-channel LaMa stand-in whose fill is the mean colour of its whole batch: a network whose
+    output changes with the batch it computes, by far more than the last bits."""
+
+    def forward(self, x):
+        return x[:, :3] + x[:, 3:4] * x[:, :3].mean(dim=(0, 2, 3), keepdim=True)
+
+
+@pytest.fixture(scope="module")
+def lama_reference(tmp_path_factory):
+    """A run with ``--inpaint lama`` on the batch-coupled export, batch size 1, one worker: its
+    folder and options."""
+    folder = tmp_path_factory.mktemp("lama")
+    dynamic = {0: "n", 2: "h", 3: "w"}
+    weights = export_onnx(_BatchMeanLama(), (torch.zeros(2, 4, 64, 64),), ["input"], folder / "batch-mean.onnx",
+                          {"input": dynamic, "out": dynamic})
+    options = {"inpaint": {"backend": "lama", "weights": str(weights)}}
+    render(folder / "b1-w1", config(1, 1, **options))
+    rows = [json.loads(line) for line in (folder / "b1-w1" / "manifest.jsonl").read_text().splitlines()]
+    assert {r["backends"]["inpaint"] for r in rows} == {"lama:batch-mean.onnx"}
+    # images with both views written: their fill is the mean over two views
+    assert any(sum(r["sample_id"] == row["sample_id"] for r in rows) == 2 for row in rows)
+    return folder / "b1-w1", options
+
+
+@pytest.mark.parametrize(("batch_size", "workers", "device_arrays"), [(3, 1, None), (1, 2, None), (3, 2, None),
+                                                                       (3, 2, True)])
+def test_lama_the_same_bytes_whatever_the_batch_size_and_workers(lama_reference, tmp_path, batch_size, workers,
+                                                                 device_arrays):
+    """One network call per source image: a batch-coupled network gives the same bytes."""
+    reference, options = lama_reference
+    render(tmp_path / "out", config(batch_size, workers, **options), device_arrays=device_arrays)
+    same_dataset(reference, tmp_path / "out")
+
+
+def test_lama_the_same_bytes_when_a_resumed_run_redoes_one_view_of_an_image(lama_reference, tmp_path):
+    """A run killed after one view of an image was written: the rerun fills the other view with
+    the finished one beside it, as the first run did."""
+    reference, options = lama_reference
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    lines = (out / "manifest.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    both = next(r["sample_id"] for r in rows if sum(x["sample_id"] == r["sample_id"] for x in rows) == 2)
+    drop = next(k for k, r in enumerate(rows) if r["sample_id"] == both and r["view_index"] == 1)
+    (out / "manifest.jsonl").write_text("".join(line + "\n" for k, line in enumerate(lines) if k != drop))
+    result = render(out, config(3, 2, **options))
+    assert result.stats.pairs_written == 1
+    same_dataset(reference, out)
+
+
+def test_lama_a_batch_redone_image_by_image_the_same_bytes(lama_reference, tmp_path, monkeypatch):
+    """The batch of 6 fails at scene-002's views and is redone image by image: the other images'
+    network fills are the ones of a clean run."""
+    reference, options = lama_reference
+    _spoil_scene_2(monkeypatch)
+    result = Renderer(f"demo:{N_DEMO}", tmp_path / "out", config(N_DEMO, 2, **options)).run()
+    assert [f[1] for f in result.failures] == ["views"]
+    good = {k: v for k, v in file_contents(reference).items() if "scene-002" not in k}
+    assert good and file_contents(tmp_path / "out") == good
+
+
 @pytest.mark.gpu
 def test_cuda_the_same_bytes_whatever_the_batch_size(tmp_path):
     render(tmp_path / "a", config(1, 1, device="cuda:0"))
@@ -78,19 +142,23 @@ def test_cuda_the_same_bytes_whatever_the_batch_size(tmp_path):
     same_dataset(tmp_path / "a", tmp_path / "b")
 
 
-def test_bad_input_in_one_image_fails_that_image_only(reference, tmp_path, monkeypatch):
-    """A depth map out of range in one image of a batch of 6: that image fails at the views (one
-    line in failures.jsonl), the other five are written as in a clean run."""
+def _spoil_scene_2(monkeypatch):
+    """scene-002's relative depth made NaN: its views fail."""
     prepare = job_module.prepare
-    bad = "demo/scene-002"
 
     def spoiled(work, cfg, *, device):
         p = prepare(work, cfg, device=device)
-        if work.key == bad:
+        if work.key == "demo/scene-002":
             p.depth_rel = p.depth_rel * np.float32(np.nan)
         return p
 
     monkeypatch.setattr(job_module, "prepare", spoiled)
+
+
+def test_bad_input_in_one_image_fails_that_image_only(reference, tmp_path, monkeypatch):
+    """A depth map out of range in one image of a batch of 6: that image fails at the views (one
+    line in failures.jsonl), the other five are written as in a clean run."""
+    _spoil_scene_2(monkeypatch)
     result = Renderer(f"demo:{N_DEMO}", tmp_path / "out", config(N_DEMO, 2)).run()
     assert [(f[1], "\n" in f[2]) for f in result.failures] == [("views", False)]
     assert "depth_rel" in result.failures[0][2] and result.failures[0][0] == "demo:scene-002"
