@@ -85,6 +85,12 @@ def file_name(stem: str) -> str:
         raise ValueError(f"{stem!r} is not a file of the dataset format; known: {sorted(SUFFIXES)}") from None
 
 
+def pair_folder(row: Mapping[str, Any]) -> str:
+    """The folder of a pair in the folder layout, relative to OUT (``pairs/<pair_id>``, or
+    ``rejected/<pair_id>`` for an SGCV-rejected pair), from its manifest row."""
+    return f"{PAIRS_DIR if row.get('kept', True) else REJECTED_DIR}/{row['pair_id']}"
+
+
 def read_rows(path: Path, *, repair: bool) -> list[dict]:
     """Rows of a JSONL file of OUT, for the writer's own bookkeeping: complete lines only (a
     trailing line without newline is a killed append: dropped and, with ``repair``, cut from the

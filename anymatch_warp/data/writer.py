@@ -281,29 +281,16 @@ class DatasetWriter:
         Returns:
             the manifest row as written.
         """
+        if self.format_version == 2:
+            encoded = encode_pair(row, files)
+            return self.write_members(row, encoded.members, overrides=bool(encoded.overrides))
         pair_id = row["pair_id"]
         parent = PAIRS_DIR if row.get("kept", True) else REJECTED_DIR
         if self.store is not None:
-            overrides = False
-            if self.format_version == 2:
-                encoded = encode_pair(row, files)
-                members, overrides = encoded.members, bool(encoded.overrides)
-                full = {"pair_id": pair_id, "format_version": 2,
-                        **{k: v for k, v in row.items() if k not in ("pair_id", "format_version", "files")}}
-                full["files"] = {Path(name).stem: name for name in members}
-            else:
-                full, members = format1_members(row, files)
-            self.store.stage(pair_id, members, series=parent, shared=SHARED_MEMBERS + FORMAT1_SHARED)
-            self.append_row(MANIFEST, full)
-            with self._lock:
-                self.finished.add(pair_id)
-                self.overrides += overrides
-            return full
+            return self._stage(parent, *format1_members(row, files))
         tmp = self.out / TMP_DIR / pair_id
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        if self.format_version == 2:
-            return self._write_members(row, files, parent, tmp)
         names: dict[str, str] = {}
         for name, image in files.images.items():
             names[name] = file_name(name)
@@ -328,21 +315,50 @@ class DatasetWriter:
         (tmp / names[META]).write_text(to_json({**full, **files.meta}, indent=2) + "\n")
         return self._publish(tmp, parent, full)
 
-    def _write_members(self, row: dict, files: PairFiles, parent: str, tmp: Path) -> dict:
-        """Format 2: the pair's members (``codec.encode_pair``) as files of its folder, the shared
-        ones hard-linked to an earlier pair's file of the same bytes."""
+    def write_members(self, row: dict, members: Mapping[str, bytes], *, overrides: bool = False) -> dict:
+        """Write one format-2 pair given as its members atomically and append its manifest row.
+
+        Args:
+            row: as :meth:`write_pair`'s.
+            members: member name → bytes: ``codec.encode_pair``'s, or a format-2 pair's members
+                read from another dataset (``convert`` copies them). The members the pairs of a
+                source share (``format.SHARED_MEMBERS``) are stored once: hard-linked to an
+                earlier pair's file of the same bytes in the folder layout, staged once in the
+                shard layout.
+            overrides: whether a derived array is stored as it is (counted in ``overrides``).
+
+        Returns:
+            the manifest row as written.
+        """
+        if self.format_version != 2:
+            raise ValueError(f"write_members writes format-2 pairs; this writer writes format {self.format_version}")
         pair_id = row["pair_id"]
-        encoded = encode_pair(row, files)
-        for name, data in encoded.members.items():
-            if name in encoded.shared:
+        parent = PAIRS_DIR if row.get("kept", True) else REJECTED_DIR
+        full = {"pair_id": pair_id, "format_version": 2,
+                **{k: v for k, v in row.items() if k not in ("pair_id", "format_version", "files")}}
+        if self.store is not None:
+            full["files"] = {Path(name).stem: name for name in members}
+            return self._stage(parent, full, members, overrides=overrides)
+        tmp = self.out / TMP_DIR / pair_id
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for name, data in members.items():
+            if name in SHARED_MEMBERS:
                 self._write_shared(content_digest("member", name, np.frombuffer(data, np.uint8)), pair_id, tmp / name,
                                    lambda p, d=data: write_member(p, d))
             else:
                 write_member(tmp / name, data)
-        full = {"pair_id": pair_id, "format_version": 2,
-                **{k: v for k, v in row.items() if k not in ("pair_id", "format_version", "files")}}
-        full["files"] = {Path(name).stem: f"{parent}/{pair_id}/{name}" for name in encoded.members}
-        return self._publish(tmp, parent, full, overrides=bool(encoded.overrides))
+        full["files"] = {Path(name).stem: f"{parent}/{pair_id}/{name}" for name in members}
+        return self._publish(tmp, parent, full, overrides=overrides)
+
+    def _stage(self, parent: str, full: dict, members: Mapping[str, bytes], *, overrides: bool = False) -> dict:
+        """The shard layout: stage a pair's members (``ShardStore.stage``), then append its row."""
+        self.store.stage(full["pair_id"], members, series=parent, shared=SHARED_MEMBERS + FORMAT1_SHARED)
+        self.append_row(MANIFEST, full)
+        with self._lock:
+            self.finished.add(full["pair_id"])
+            self.overrides += overrides
+        return full
 
     def _publish(self, tmp: Path, parent: str, full: dict, *, overrides: int = 0) -> dict:
         """Rename a pair's finished ``.tmp`` folder into place, then append its manifest row (the

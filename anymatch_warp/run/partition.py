@@ -106,7 +106,7 @@ def _read_config(folder: Path) -> dict:
 
 
 def _pair_folder(out: Path, row: dict) -> Path:
-    return out / (fmt.PAIRS_DIR if row.get("kept", True) else fmt.REJECTED_DIR) / row["pair_id"]
+    return out / fmt.pair_folder(row)
 
 
 def _transfer(src: Path, dst: Path, mode: str) -> None:
