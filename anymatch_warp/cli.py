@@ -481,24 +481,34 @@ def merge(ctx: click.Context, out: Path, shard_dirs: tuple[Path, ...], mode: str
 @click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.pass_context
-def convert(ctx: click.Context, src: Path, dest: Path) -> None:
-    """Rewrite the format-1 dataset SRC in format 2 into DEST, losslessly (docs/DATASET.md): the
-    derivable arrays are checked against SRC's files bit for bit, and kept as they are where they
-    would differ. A killed convert can be rerun; it converts what DEST lacks.
+def convert(ctx: click.Context, src: Path, dest: Path, **layout: Any) -> None:
+    """Rewrite the dataset SRC (format 1 or 2, either layout) in format 2 into DEST, in the layout
+    --output.layout names, losslessly (docs/DATASET.md): format-1 pairs are re-encoded, their
+    derivable arrays checked against SRC's files bit for bit and kept as they are where they would
+    differ; format-2 pairs are copied member for member (folders ↔ shards). A killed convert can
+    be rerun; it converts what DEST lacks.
 
-    Exit codes: 0 converted; 2 bad input (SRC not a format-1 dataset, a pair's file unreadable).
+    Exit codes: 0 converted; 2 bad input (SRC not a dataset, a pair's file unreadable, DEST of
+    another config or layout).
     """
     from anymatch_warp.data.convert import convert_dataset
+    from anymatch_warp.data.writer import OutputConfig
 
     console = Console()
     try:
-        res = convert_dataset(src, dest)
+        output = OutputConfig(**{lo.leaf.path.split(".", 1)[1]: layout[lo.option.name] for lo in _OUTPUT_OPTIONS})
+        res = convert_dataset(src, dest, output=output)
     except AnymatchError as exc:
         console.line(f"error: {exc}")
         ctx.exit(EXIT_USAGE)
         return
-    console.line(f"anymatch-warp convert → {dest}: {res.pairs} pairs converted, {res.skipped} already there, "
-                 f"{res.overrides} with an array stored as it is")
+    console.line(f"anymatch-warp convert → {dest} ({output.layout}): {res.pairs} pairs converted, "
+                 f"{res.skipped} already there, {res.overrides} with an array stored as it is")
+
+
+# convert's --output.layout and --output.shard-bytes: render's own options (names, help, checks)
+_OUTPUT_OPTIONS = [_leaf_option(lo.leaf) for lo in _LEAF_OPTIONS if lo.leaf.path.startswith("output.")]
+convert.params.extend(lo.option for lo in _OUTPUT_OPTIONS)
 
 
 @cli.command()

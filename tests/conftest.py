@@ -77,3 +77,13 @@ def demo_dataset_v1(tmp_path_factory):
     r = invoke("render", "demo:2", out, *DEMO_RENDER_ARGS, "--format-version", "1")
     assert r.exit_code == 0, r.output
     return out
+
+
+@pytest.fixture(scope="session")
+def demo_dataset_shards(tmp_path_factory):
+    """``demo_dataset`` rendered with ``--output.layout shards`` (the same pairs, packed in tar
+    shards). Read it, never change it (copy it first)."""
+    out = tmp_path_factory.mktemp("demo-shards") / "out"
+    r = invoke("render", "demo:2", out, *DEMO_RENDER_ARGS, "--output.layout", "shards")
+    assert r.exit_code == 0, r.output
+    return out

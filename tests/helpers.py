@@ -45,6 +45,17 @@ def file_contents(out: Path) -> dict:
     return got
 
 
+def layout_files(out: Path) -> dict:
+    """Every file a shard layout holds besides the row files: shards, indices, staged pairs (and
+    any pair folder, which a shard layout should not have), as raw bytes."""
+    got = {}
+    for parent in ("shards", ".staging", "pairs", "rejected"):
+        for f in sorted((out / parent).rglob("*")):
+            if f.is_file():
+                got[f.relative_to(out).as_posix()] = f.read_bytes()
+    return got
+
+
 def sorted_rows(out: Path, name: str = "manifest.jsonl") -> list[str]:
     """The rows of ``out/name`` as sorted JSON strings: a manifest compared as a set of rows."""
     from anymatch_warp.data.format import read_rows

@@ -14,23 +14,13 @@ from anymatch_warp.data.format import read_manifest
 from anymatch_warp.data.shards import PairReader, ShardReader, ShardStore
 from anymatch_warp.errors import ConfigError
 from anymatch_warp.run.partition import find_shard_folders, merge_datasets
-from tests.helpers import invoke, sorted_rows
+from tests.helpers import invoke, layout_files, sorted_rows
 
 BASE = ["--size", "48", "--pairs-per-image", "2", "--eta", "0", "--workers", "1", "--batch-size", "1",
         "--modalities", "ir,depth,event", "--overlap-min", "0.2"]
 SHARD_BYTES = 120_000  # a few pairs of 48² per shard: several shards, sources cut across them
 SHARDED = [*BASE, "--output.layout", "shards", "--output.shard-bytes", SHARD_BYTES]
 N_DEMO = 4
-
-
-def layout_files(out) -> dict:
-    """Every file a shard layout holds besides the row files: shards, indices, staged pairs."""
-    got = {}
-    for parent in ("shards", ".staging", "pairs", "rejected"):
-        for f in sorted((out / parent).rglob("*")):
-            if f.is_file():
-                got[f.relative_to(out).as_posix()] = f.read_bytes()
-    return got
 
 
 @pytest.fixture(scope="module")
