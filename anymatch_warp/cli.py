@@ -761,7 +761,8 @@ def verify(ctx: click.Context, out: Path, tolerance: float, depth_tolerance: flo
               help="loftr: LoFTR/EfficientLoFTR MegaDepth scene_info .npz files and train_list.txt; roma: "
                    "RoMa/DKM prep_scene_info .npy files; wds: WebDataset tar shards of every file of each pair.")
 @click.option("--dest", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Folder to write (default OUT/index/loftr, OUT for roma, OUT/index/wds).")
+              help="Folder to write (default OUT/index/loftr, OUT for roma, OUT/index/wds; roma of a shard "
+                   "layout: OUT/index/roma). A shard layout's images and depth files go into it too.")
 @click.option("--modalities", default="rgb", show_default=True,
               help="loftr/roma: comma-separated view-0 modalities (rgb, ir, depth, normal, event), "
                    "each in scenes of its own.")
@@ -770,7 +771,7 @@ def verify(ctx: click.Context, out: Path, tolerance: float, depth_tolerance: flo
 @click.option("--pairs-per-shard", type=int, default=1000, show_default=True, help="wds: pairs per tar shard.")
 @click.option("--data-root", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="loftr/roma: the folder the trainer's data root will name; paths in the index are relative to "
-                   "it (default OUT).")
+                   "it (default OUT; for a shard layout DEST, which holds the files the index names).")
 @click.option("--include-rejected", is_flag=True, default=False,
               help="Export the pairs SGCV rejected too (written with --write-rejected), not only kept ones.")
 @click.option("--depth-scale", type=float, default=1000.0, show_default=True,
@@ -779,8 +780,9 @@ def verify(ctx: click.Context, out: Path, tolerance: float, depth_tolerance: flo
 @click.pass_context
 def export(ctx: click.Context, out: Path, fmt: str, dest: Path | None, modalities: str, pairs_per_scene: int,
            pairs_per_shard: int, data_root: Path | None, include_rejected: bool, depth_scale: float) -> None:
-    """Index or pack OUT for training code: LoFTR / RoMa scene infos over the pair folders, or
-    WebDataset shards (docs/LOADER.md). One line on stdout says what was written.
+    """Index or pack OUT for training code: LoFTR / RoMa scene infos over the pairs' image and
+    depth files (for a shard layout, written under DEST), or WebDataset shards (docs/LOADER.md).
+    One line on stdout says what was written.
 
     Exit codes: 0 written; 2 bad input.
     """

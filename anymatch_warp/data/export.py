@@ -11,6 +11,14 @@ min(overlap0, overlap1). Depth maps are written beside the pair's files as ``dep
 ``depth`` dataset, (S, S) float32 z-depth, 0 = no value (both trainers read
 depth through h5py; h5py is needed here too: ``pip install h5py``, or the ``h5`` extra).
 
+The trainers read image and depth files by path relative to a data root. In the folder layout
+that is OUT and the files are the pair folders' own (a format-2 pair's derived image1 is written
+there as ``image1.png``). A shard-layout dataset has no pair folders: DEST gets a mirror of
+them, ``DEST/pairs/<pair_id>/`` (``rejected/`` for rejected pairs) with the images the index
+names as PNG (a stored member's bytes as they are) and the depth .h5 files, and the data root
+defaults to DEST. The paths are relative to the data root in both, so the two layouts of one
+render give the same index, byte for byte (``_IndexFiles``).
+
 Depth units: the trainers' projection divides by z + 1e-4 (a guard against z = 0), which moves a
 projected pixel (x, y) by about (x, y)·1e-4/z. The rendered depth is in the depth stage's
 normalised units (view 0's largest depth is 1; about 0.1–1.5 on the demo), where that is up to a
@@ -67,11 +75,19 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from anymatch_warp.data.codec import png_bytes, read_pair
-from anymatch_warp.data.format import MANIFEST, MODALITIES, MODALITY_FILES, PairRecord
+from anymatch_warp.data.codec import members_of_row, meta_matrices, pair_arrays, png_bytes
+from anymatch_warp.data.format import (
+    MANIFEST,
+    META_MEMBER,
+    MODALITIES,
+    MODALITY_FILES,
+    PairRecord,
+    file_name,
+    pair_folder,
+)
 from anymatch_warp.data.format import read_pairs as read_manifest
-from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig, PairFilter, read_meta, select_pairs
-from anymatch_warp.data.shards import is_shard_layout, sample_key, shard_reader, tar_member
+from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig, PairFilter, select_pairs
+from anymatch_warp.data.shards import is_shard_layout, sample_key, shard_reader, tar_member, write_atomically
 from anymatch_warp.errors import ConfigError, InputError
 
 # RoMa's pixel frame has pixel (i, j) centred at (j + 0.5, i + 0.5).
@@ -115,52 +131,101 @@ def _check_depth_scale(depth_scale: float) -> float:
     return float(depth_scale)
 
 
-def _depth_h5_path(record: PairRecord, view: str, depth_scale: float) -> str:
-    """The depth file of ``view`` at ``depth_scale`` in the pair's folder (the folder of its
-    meta.json), relative to OUT: ``depth{view}.h5`` at DEPTH_SCALE, ``depth{view}_x{scale}.h5`` at
-    another scale, so exports at different scales never overwrite each other's depth."""
-    name = f"depth{view}.h5" if depth_scale == DEPTH_SCALE else f"depth{view}_x{depth_scale:g}.h5"
-    return Path(record.files["meta"]).with_name(name).as_posix()
+class _IndexFiles:
+    """The files an index names, relative to ``base``, made where the dataset has none.
 
+    The folder layout: ``base`` is OUT; a pair's image files are its own, and what is not a file
+    there (a format-2 pair's derived image1, the depth .h5 files) is written into the pair's
+    folder. The shard layout: ``base`` is DEST, which gets a mirror of the folder layout's pair
+    folders (``pairs/<pair_id>/`` or ``rejected/<pair_id>/``) holding the files the index names:
+    the images as PNG (a stored member's bytes as they are, a derived image1 encoded as the
+    folder layout's) and the depth .h5 files. So the paths relative to ``base``, and the index,
+    are the same for both layouts of a dataset.
 
-def _depth_h5_current(root: Path, record: PairRecord, rel: str, depth_scale: float, h5py) -> bool:
-    """Whether ``rel`` holds this pair's depth at ``depth_scale``: written after every file of the
-    pair and with the same scale attribute."""
-    h5 = root / rel
-    if not h5.is_file():
-        return False
-    newest = max((f.stat().st_mtime_ns for f in (root / r for r in set(record.files.values())) if f.is_file()),
-                 default=0)
-    if h5.stat().st_mtime_ns < newest:
-        return False
-    try:
-        with h5py.File(h5, "r") as f:
-            return float(f["depth"].attrs.get("depth_scale", 1.0)) == depth_scale
-    except (OSError, KeyError):
-        return False
+    A file made before is reused while it is newer than the pair's source (its files; its shard or
+    staged file) and, for depth, has the same ``depth_scale``.
+    """
 
+    def __init__(self, root: Path, dest: Path):
+        self.root = root
+        self.shards = shard_reader(root) if is_shard_layout(root) else None
+        self.base = dest if self.shards is not None else root
 
-def _write_depth_h5(root: Path, rel: str, depth: np.ndarray, depth_scale: float, h5py) -> None:
-    """Write (H, W) z-depth times ``depth_scale`` as float32 dataset ``depth`` (0 stays 0)."""
-    h5 = root / rel
-    tmp = h5.with_name(h5.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        dataset = f.create_dataset("depth", data=(np.asarray(depth, np.float64) * depth_scale).astype(np.float32))
-        dataset.attrs["depth_scale"] = depth_scale
-    os.replace(tmp, h5)  # a killed export leaves no half-written file under the real name
+    def folder(self, record: PairRecord) -> Path:
+        """The pair's folder, relative to ``base`` (in the folder layout the folder of its meta.json)."""
+        return Path(record.files["meta"]).parent if self.shards is None else Path(pair_folder(record.row))
 
+    def _source_mtime(self, record: PairRecord) -> int | None:
+        """When the pair's stored bytes last changed (ns), or None if they cannot be found."""
+        if self.shards is None:
+            return max((f.stat().st_mtime_ns for f in (self.root / r for r in set(record.files.values()))
+                        if f.is_file()), default=0)
+        index = self.shards.where.get(record.pair_id)
+        path = index.path if index is not None else self.shards.staged.get(record.pair_id, (None, None))[1]
+        try:
+            return path.stat().st_mtime_ns if path is not None else None
+        except OSError:
+            return None
 
-def _image1_file(root: Path, record: PairRecord) -> str:
-    """image1's file relative to root; a format-2 pair (which derives it) gets ``image1.png``
-    written into its folder first, for trainers that read image files."""
-    if "image1" in record.files:
-        return record.files["image1"]
-    rel = Path(record.files["meta"]).with_name("image1.png").as_posix()
-    if not (root / rel).is_file():
-        tmp = root / (rel + ".tmp")
-        tmp.write_bytes(png_bytes(read_pair(root, record, ["image1"])["image1"], "image1.png"))
-        os.replace(tmp, root / rel)
-    return rel
+    def _current(self, path: Path, record: PairRecord) -> bool:
+        newest = self._source_mtime(record)
+        return newest is not None and path.is_file() and path.stat().st_mtime_ns >= newest
+
+    def image(self, record: PairRecord, stem: str) -> str:
+        """The PNG of image ``stem`` (``image0``, ``image0_ir``, ``image1``, ...) of the pair,
+        relative to ``base``, written first where the dataset has no such file."""
+        if self.shards is None and stem in record.files:
+            return record.files[stem]
+        name = file_name(stem)
+        rel = (self.folder(record) / name).as_posix()
+        path = self.base / rel
+        if not self._current(path, record):
+            members = members_of_row(self.root, record.row)
+            if stem in record.files:  # a stored member: its bytes as they are
+                data = members.bytes(name)
+            else:  # derived (format 2's image1): encoded as the folder layout's image1.png
+                data = png_bytes(pair_arrays(members, [stem], version=record.format_version)[stem], name)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomically(path, [data], durable=False)
+        return rel
+
+    def depth(self, record: PairRecord, view: str, depth_scale: float) -> str:
+        """The depth file of ``view`` at ``depth_scale`` in the pair's folder, relative to
+        ``base``: ``depth{view}.h5`` at DEPTH_SCALE, ``depth{view}_x{scale}.h5`` at another
+        scale, so exports at different scales never overwrite each other's depth."""
+        name = f"depth{view}.h5" if depth_scale == DEPTH_SCALE else f"depth{view}_x{depth_scale:g}.h5"
+        return (self.folder(record) / name).as_posix()
+
+    def depth_current(self, record: PairRecord, rel: str, depth_scale: float, h5py) -> bool:
+        """Whether ``rel`` holds this pair's depth at ``depth_scale``: written after the pair's
+        source and with the same scale attribute."""
+        h5 = self.base / rel
+        if not self._current(h5, record):
+            return False
+        try:
+            with h5py.File(h5, "r") as f:
+                return float(f["depth"].attrs.get("depth_scale", 1.0)) == depth_scale
+        except (OSError, KeyError):
+            return False
+
+    def write_depth(self, rel: str, depth: np.ndarray, depth_scale: float, h5py) -> None:
+        """Write (H, W) z-depth times ``depth_scale`` as float32 dataset ``depth`` (0 stays 0)."""
+        h5 = self.base / rel
+        h5.parent.mkdir(parents=True, exist_ok=True)
+        tmp = h5.with_name(h5.name + ".tmp")
+        with h5py.File(tmp, "w") as f:
+            dataset = f.create_dataset("depth", data=(np.asarray(depth, np.float64) * depth_scale).astype(np.float32))
+            dataset.attrs["depth_scale"] = depth_scale
+        os.replace(tmp, h5)  # a killed export leaves no half-written file under the real name
+
+    def matrices(self, record: PairRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """K0, K1 (3, 3) and T_0to1 (4, 4) float64 of the pair, from its meta.json (either layout)."""
+        members = members_of_row(self.root, record.row)
+        meta = pair_arrays(members, ["meta"], version=record.format_version)["meta"]
+        try:
+            return meta_matrices(meta, members.place(META_MEMBER))
+        except InputError as exc:
+            raise members.error(META_MEMBER, exc.reason) from None
 
 
 def _central_match(corr1to0: np.ndarray) -> np.ndarray:
@@ -220,14 +285,15 @@ def _check_options(modalities: Sequence[str], pairs_per_scene: int, scene_prefix
     return modalities
 
 
-def _build_scenes(root: Path, pair_filter: PairFilter, modalities: tuple[str, ...], pairs_per_scene: int,
-                  scene_prefix: str, data_root: Path, depth_scale: float,
+def _build_scenes(root: Path, files: _IndexFiles, pair_filter: PairFilter, modalities: tuple[str, ...],
+                  pairs_per_scene: int, scene_prefix: str, data_root: Path, depth_scale: float,
                   with_central_matches: bool) -> tuple[list[_Scene], int]:
     """The scenes of each modality, reading each pair's arrays through ``AnymatchPairs`` (so every
-    format and layout the loader reads exports the same way); writes the depth .h5 files that are
-    not current. Returns the scenes and the number of depth files written."""
+    format and layout the loader reads exports the same way); writes the files ``files`` makes
+    (depth .h5, and images where the dataset has no file) that are not current. Returns the
+    scenes and the number of depth files written."""
     h5py = _h5py()
-    rel_to_data = lambda rel: Path(os.path.relpath(root / rel, data_root)).as_posix()  # noqa: E731
+    rel_to_data = lambda rel: Path(os.path.relpath(files.base / rel, data_root)).as_posix()  # noqa: E731
     depth_done: dict[str, tuple[str, str]] = {}
     central: dict[str, np.ndarray] = {}
     written = 0
@@ -239,21 +305,21 @@ def _build_scenes(root: Path, pair_filter: PairFilter, modalities: tuple[str, ..
             scene = _Scene(f"{scene_prefix}_{modality}_{start // pairs_per_scene:04d}", modality)
             for index in range(start, min(start + pairs_per_scene, len(pairs))):
                 record = pairs.records[index]
-                K0, K1, T_0to1 = read_meta(root / record.files["meta"])
-                rels = (_depth_h5_path(record, "0", depth_scale), _depth_h5_path(record, "1", depth_scale))
+                K0, K1, T_0to1 = files.matrices(record)
+                rels = (files.depth(record, "0", depth_scale), files.depth(record, "1", depth_scale))
                 needs_depth = record.pair_id not in depth_done and not all(
-                    _depth_h5_current(root, record, rel, depth_scale, h5py) for rel in rels)
+                    files.depth_current(record, rel, depth_scale, h5py) for rel in rels)
                 if needs_depth or (with_central_matches and record.pair_id not in central):
                     sample = pairs[index]
                     if needs_depth:
                         for view, rel in zip("01", rels):
-                            _write_depth_h5(root, rel, sample[f"depth{view}"].numpy(), depth_scale, h5py)
+                            files.write_depth(rel, sample[f"depth{view}"].numpy(), depth_scale, h5py)
                         written += 2
                     if with_central_matches:
                         central[record.pair_id] = _central_match(sample["corr1to0"].numpy())
                 depth_done[record.pair_id] = rels
-                scene.image_paths += [rel_to_data(record.files[MODALITY_FILES[modality]]),
-                                      rel_to_data(_image1_file(root, record))]
+                scene.image_paths += [rel_to_data(files.image(record, MODALITY_FILES[modality])),
+                                      rel_to_data(files.image(record, "image1"))]
                 scene.depth_paths += [rel_to_data(rel) for rel in rels]
                 scene.intrinsics += [K0, K1]
                 scene.poses += [np.eye(4), _scaled_pose(T_0to1, depth_scale)]
@@ -266,6 +332,7 @@ def _build_scenes(root: Path, pair_filter: PairFilter, modalities: tuple[str, ..
 
 def _prepare(root, dest, default_dest, modalities, pair_filter, pairs_per_scene, scene_prefix, data_root,
              depth_scale):
+    """Checked options; ``default_dest``: (for the folder layout, for the shard layout), relative to root."""
     root = Path(root)
     modalities = _check_options(modalities, pairs_per_scene, scene_prefix)
     depth_scale = _check_depth_scale(depth_scale)
@@ -273,19 +340,16 @@ def _prepare(root, dest, default_dest, modalities, pair_filter, pairs_per_scene,
         pair_filter = PairFilter.from_dict(pair_filter)
     # InputError for a folder without a manifest, before any file is written
     records = select_pairs(read_manifest(root), pair_filter)
-    if is_shard_layout(root):  # the trainers read image and depth files beside each pair's meta.json
-        raise InputError(root / MANIFEST, "a shard-layout dataset has no pair folders for a MegaDepth-style index "
-                                          "to name files in; export it with --format wds, or render it with "
-                                          "--output.layout folders")
     homography = [r for r in records if r.synthesis == "homography"]
     if homography:
         raise InputError(root / MANIFEST, f"{len(homography)} pair(s), e.g. {homography[0].pair_id}, are "
                                           "homography-synthesis pairs: they have no depth, intrinsics or pose for a "
                                           "MegaDepth-style index; export them with --format wds or read them with "
                                           "AnymatchPairs (H_0to1)")
-    dest = Path(dest) if dest is not None else root / default_dest
-    data_root = Path(data_root) if data_root is not None else root
-    return root, dest, data_root, modalities, pair_filter, depth_scale
+    dest = Path(dest) if dest is not None else root / default_dest[is_shard_layout(root)]
+    files = _IndexFiles(root, dest)
+    data_root = Path(data_root) if data_root is not None else files.base
+    return root, dest, files, data_root, modalities, pair_filter, depth_scale
 
 
 def _save_atomically(path: Path, save) -> None:
@@ -347,16 +411,17 @@ def export_loftr(
         pair_filter: which manifest rows (default: kept pairs).
         pairs_per_scene: scene size (LoFTR samples ``TRAINER.N_SAMPLES_PER_SUBSET`` pairs per scene per epoch).
         scene_prefix: scene names are ``{prefix}_{modality}_{k:04d}``.
-        data_root: the folder the trainer's ``TRAIN_DATA_ROOT`` will name; paths are relative to it. Default ``root``.
+        data_root: the folder the trainer's ``TRAIN_DATA_ROOT`` will name; paths are relative to it. Default
+            ``root``; for a shard-layout dataset ``dest``, which then holds the files the index names (module doc).
         depth_scale: factor of the exported depth and translation (module doc); > 0.
 
     Returns:
         ExportResult.
     """
-    root, dest, data_root, modalities, pair_filter, depth_scale = _prepare(
-        root, dest, Path("index") / "loftr", modalities, pair_filter, pairs_per_scene, scene_prefix, data_root,
-        depth_scale)
-    scenes, written = _build_scenes(root, pair_filter, modalities, pairs_per_scene, scene_prefix, data_root,
+    loftr = Path("index") / "loftr"
+    root, dest, files, data_root, modalities, pair_filter, depth_scale = _prepare(
+        root, dest, (loftr, loftr), modalities, pair_filter, pairs_per_scene, scene_prefix, data_root, depth_scale)
+    scenes, written = _build_scenes(root, files, pair_filter, modalities, pairs_per_scene, scene_prefix, data_root,
                                     depth_scale, with_central_matches=True)
     (dest / "scene_info").mkdir(parents=True, exist_ok=True)
     result = ExportResult(dest, depth_files=written, depth_scale=depth_scale,
@@ -391,8 +456,10 @@ def export_roma(
     Args:
         root: the OUT folder.
         dest: the folder that gets ``prep_scene_info/*.npy``; default ``root`` (RoMa's
-            ``MegadepthBuilder(data_root=...)`` looks for ``data_root/prep_scene_info``).
-        data_root: the folder RoMa's ``data_root`` will name; paths are relative to it. Default ``root``.
+            ``MegadepthBuilder(data_root=...)`` looks for ``data_root/prep_scene_info``), and
+            ``root/index/roma`` for a shard-layout dataset (which gets the files there too).
+        data_root: the folder RoMa's ``data_root`` will name; paths are relative to it. Default ``root``;
+            for a shard-layout dataset ``dest``.
         modalities, pair_filter, pairs_per_scene, scene_prefix, depth_scale: as ``export_loftr``.
             Scene names never equal RoMa's hard-coded MegaDepth test/ignore scene names (those are
             digits only).
@@ -400,9 +467,10 @@ def export_roma(
     Returns:
         ExportResult (list_path None: RoMa lists ``prep_scene_info`` itself).
     """
-    root, dest, data_root, modalities, pair_filter, depth_scale = _prepare(
-        root, dest, Path("."), modalities, pair_filter, pairs_per_scene, scene_prefix, data_root, depth_scale)
-    scenes, written = _build_scenes(root, pair_filter, modalities, pairs_per_scene, scene_prefix, data_root,
+    root, dest, files, data_root, modalities, pair_filter, depth_scale = _prepare(
+        root, dest, (Path("."), Path("index") / "roma"), modalities, pair_filter, pairs_per_scene, scene_prefix,
+        data_root, depth_scale)
+    scenes, written = _build_scenes(root, files, pair_filter, modalities, pairs_per_scene, scene_prefix, data_root,
                                     depth_scale, with_central_matches=False)
     (dest / "prep_scene_info").mkdir(parents=True, exist_ok=True)
     result = ExportResult(dest, depth_files=written, depth_scale=depth_scale,

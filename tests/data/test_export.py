@@ -260,3 +260,78 @@ def test_export_command(out, tmp_path):
     r = invoke("export", root, "--format", "loftr", "--modalities", "sonar", "--dest", tmp_path / "x")
     assert r.exit_code == 2 and "modalities: expected distinct names" in r.output and "got ['sonar']" in r.output
     assert not (tmp_path / "x").exists()
+
+
+def _files_under(folder):
+    return {f.relative_to(folder).as_posix(): f for f in sorted(folder.rglob("*")) if f.is_file()}
+
+
+def test_both_layouts_of_a_render_export_the_same_index(demo_dataset, demo_dataset_shards, tmp_path):
+    """A shard layout's export gets the pair folders' files mirrored under DEST and, with the
+    default data roots, the index of the folder layout byte for byte; a rerun reuses the files."""
+    import shutil
+
+    folders, shards = tmp_path / "folders", tmp_path / "shards"
+    shutil.copytree(demo_dataset, folders)  # the folder layout's export writes into the pair folders
+    shutil.copytree(demo_dataset_shards, shards)
+    before = _files_under(shards)
+    options = {"modalities": ("rgb", "ir"), "pairs_per_scene": 3}
+    for export, dest, default in ((export_loftr, "index/loftr", "index/loftr"), (export_roma, ".", "index/roma")):
+        a = export(folders, **options)
+        b = export(shards, **options)
+        assert a.dest == folders / dest and b.dest == shards / default
+        assert a.pairs_per_modality == b.pairs_per_modality == {"rgb": 4, "ir": 4}
+        assert b.depth_files == 8  # 4 pairs × 2 views, once for both modalities
+        assert [p.read_bytes() for p in a.scenes] == [p.read_bytes() for p in b.scenes], export.__name__
+        if a.list_path is not None:
+            assert a.list_path.read_bytes() == b.list_path.read_bytes()
+        # every path the index names is a file under DEST, the same file as the folder layout's
+        for scene in b.scenes:
+            info = np.load(scene, allow_pickle=True)
+            info = info.item() if isinstance(info, np.ndarray) else info
+            for rel in [*info["image_paths"], *info["depth_paths"]]:
+                assert rel.startswith("pairs/") and (b.dest / rel).is_file()
+                if rel.endswith(".png"):
+                    assert (b.dest / rel).read_bytes() == (folders / rel).read_bytes(), rel
+                else:
+                    with h5py.File(b.dest / rel) as x, h5py.File(folders / rel) as y:
+                        np.testing.assert_array_equal(x["depth"][()], y["depth"][()])
+        assert not list(b.dest.rglob("*.tmp"))
+        again = export(shards, **options)
+        assert again.depth_files == 0 and [p.read_bytes() for p in again.scenes] == [p.read_bytes() for p in b.scenes]
+    # the dataset itself is untouched: only DEST (under index/) got files
+    after = _files_under(shards)
+    assert {k: v.read_bytes() for k, v in before.items()} == {k: after[k].read_bytes() for k in before}
+    assert all(k.startswith("index/") for k in set(after) - set(before))
+
+
+def test_a_shard_layouts_files_are_refreshed_when_its_shards_change(demo_dataset_shards, tmp_path):
+    import shutil
+
+    root, dest = tmp_path / "out", tmp_path / "dest"
+    shutil.copytree(demo_dataset_shards, root)
+    first = export_loftr(root, dest)
+    image = next((dest / "pairs").glob("*/image0.png"))
+    stamps = {f: f.stat().st_mtime_ns for f in (dest / "pairs").rglob("*")}
+    assert export_loftr(root, dest).depth_files == 0
+    assert {f: f.stat().st_mtime_ns for f in stamps} == stamps  # current: nothing rewritten
+    later = max(stamps.values()) + 10**9
+    for shard in (root / "shards").glob("*.tar"):  # a rerender: newer shards
+        os.utime(shard, ns=(later, later))
+    image.write_bytes(b"stale")
+    second = export_loftr(root, dest)
+    assert second.depth_files == first.depth_files == 8
+    assert image.read_bytes() != b"stale" and image.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_shard_layouts_export_names_a_broken_shard_and_the_pair(demo_dataset_shards, tmp_path):
+    import shutil
+
+    root = tmp_path / "out"
+    shutil.copytree(demo_dataset_shards, root)
+    shard = next((root / "shards").glob("*.tar"))
+    shard.write_bytes(shard.read_bytes()[:4096])  # cut short
+    r = invoke("export", root, "--format", "loftr", "--dest", tmp_path / "l")
+    assert r.exit_code == 2, r.output
+    line = r.output.strip().splitlines()[-1]
+    assert line.startswith("error: ") and shard.name in line and "pair demo__" in line and "Traceback" not in r.output

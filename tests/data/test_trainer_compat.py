@@ -3,12 +3,14 @@ in tests/third_party, README.md there) load every pair ``export`` indexes, and t
 they compute from it with their own warp agrees with our correspondences.
 
 The data is what ``anymatch-warp render`` writes by default (format and layout), at 256² so the
-trainers' projection guard is visible at the unscaled depth units."""
+trainers' projection guard is visible at the unscaled depth units; and the session's demo render
+in both layouts, whose exports the classes read alike."""
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
+import shutil
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -211,3 +213,71 @@ def test_roma_megadepth_scenes_load_every_pair_and_warp_as_ours(rendered):
             visible = (prob[0].numpy().ravel() > 0) & ok
             assert visible.sum() > 0.2 * ok.sum()
     assert np.percentile(_errors(errors), 99) < TOLERANCE_PX
+
+
+@pytest.fixture(scope="module")
+def both_layouts(demo_dataset, demo_dataset_shards, tmp_path_factory):
+    """The session's demo render in the folder and the shard layout (copies: the folder layout's
+    export writes into its pair folders), each exported for LoFTR and RoMa with the default
+    destinations and data roots: layout → (the loader's samples by pair id, LoFTR's data root
+    and export, RoMa's data root, OUT)."""
+    base = tmp_path_factory.mktemp("layouts")
+    out = {}
+    for layout, source in (("folders", demo_dataset), ("shards", demo_dataset_shards)):
+        root = base / layout
+        shutil.copytree(source, root)
+        pairs = AnymatchPairs(root, {"corr": True})
+        samples = {pairs.records[i].pair_id: pairs[i] for i in range(len(pairs))}
+        loftr = export_loftr(root, modalities=("rgb", "ir"), pairs_per_scene=3)
+        roma = export_roma(root, modalities=("rgb", "ir"), pairs_per_scene=3)
+        # the data roots: OUT for the folder layout, DEST (which holds the files) for shards
+        assert (loftr.dest, roma.dest) == ((root / "index" / "loftr", root / "index" / "roma") if layout == "shards"
+                                           else (root / "index" / "loftr", root))
+        out[layout] = samples, (loftr.dest if layout == "shards" else root), loftr, roma.dest, root
+    return out
+
+
+def _assert_same_sample(a: dict, b: dict, roots: tuple[Path, Path], where: str) -> None:
+    """Every tensor equal, dtype included, and every other value, a path under the dataset taken
+    relative to it (the index file a sample names lies in each dataset's own folder)."""
+    assert a.keys() == b.keys(), where
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), (where, key)
+        else:
+            assert str(a[key]).replace(str(roots[0]), "OUT") == str(b[key]).replace(str(roots[1]), "OUT"), (where, key)
+
+
+@pytest.mark.parametrize("tree", ["loftr", "efficientloftr"])
+def test_loftr_reads_a_shard_layouts_export_as_the_folder_layouts(tree, both_layouts):
+    loaded = {}
+    for layout, (samples, data_root, loftr, _, _) in both_layouts.items():
+        datasets, _ = _loftr_datasets(tree, data_root, loftr, mode="train", min_overlap_score=0.0, img_resize=640,
+                                      df=8, img_padding=True, depth_padding=True)
+        loaded[layout] = [d[k] for d in datasets for k in range(len(d))]
+    samples = both_layouts["shards"][0]
+    assert len(loaded["shards"]) == len(loaded["folders"]) == 2 * len(samples) >= 8  # every pair, RGB and IR
+    roots = both_layouts["folders"][-1], both_layouts["shards"][-1]
+    for a, b in zip(loaded["folders"], loaded["shards"]):
+        _assert_same_sample(a, b, roots, a["pair_names"][1])
+        ours = samples[_pair_id(b["pair_names"][1])]
+        np.testing.assert_allclose(b["depth0"][:64, :64], ours["depth0"] * DEPTH_SCALE, rtol=1e-6)
+        np.testing.assert_allclose(b["T_0to1"][:3, 3], ours["T_0to1"][:3, 3] * DEPTH_SCALE, rtol=1e-5)
+
+
+def test_roma_reads_a_shard_layouts_export_as_the_folder_layouts(both_layouts):
+    with vendored("romatch") as load:
+        MegadepthBuilder = load("romatch.datasets.megadepth").MegadepthBuilder
+    loaded = {}
+    for layout, (_, _, _, data_root, _) in both_layouts.items():
+        scenes = MegadepthBuilder(data_root=str(data_root)).build_scenes(split="train_loftr", min_overlap=0.0,
+                                                                          ht=64, wt=64, shake_t=0)
+        loaded[layout] = {(s.scene_name, k): s[k] for s in scenes for k in range(len(s))}
+    samples = both_layouts["shards"][0]
+    assert loaded["shards"].keys() == loaded["folders"].keys() and len(loaded["shards"]) == 2 * len(samples)
+    roots = both_layouts["folders"][-1], both_layouts["shards"][-1] / "index" / "roma"
+    for key, a in loaded["folders"].items():
+        b = loaded["shards"][key]
+        _assert_same_sample(a, b, roots, str(key))
+        np.testing.assert_allclose(b["im_A_depth"], samples[_pair_id(b["im_B_path"])]["depth0"] * DEPTH_SCALE,
+                                   rtol=1e-6)

@@ -98,7 +98,7 @@ def test_every_reader_reads_the_shards_as_the_folders(whole, folders, tmp_path):
 
 def test_homography_pairs_shard_and_read_as_their_folders(tmp_path):
     """A homography pair in the shard layout: no depth member, the loader's samples and verify
-    as the folder layout's; the MegaDepth-style exports refuse a shard layout in one line."""
+    as the folder layout's; the MegaDepth-style exports refuse it in one line, as in folders."""
     from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig
 
     args = [*BASE, "--synthesis", "homography"]
@@ -119,7 +119,7 @@ def test_homography_pairs_shard_and_read_as_their_folders(tmp_path):
     r = invoke("verify", tmp_path / "s")
     assert r.exit_code == 0, r.output
     r = invoke("export", tmp_path / "s", "--format", "roma", "--dest", tmp_path / "roma")
-    assert r.exit_code == 2 and "shard-layout dataset" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "homography-synthesis pairs" in r.output and "Traceback" not in r.output
 
 
 def test_format_1_pairs_shard_as_their_folder_files(tmp_path):
