@@ -14,23 +14,13 @@ from anymatch_warp.data.format import read_manifest
 from anymatch_warp.data.shards import PairReader, ShardReader, ShardStore
 from anymatch_warp.errors import ConfigError
 from anymatch_warp.run.partition import find_shard_folders, merge_datasets
-from tests.helpers import invoke, sorted_rows
+from tests.helpers import invoke, layout_files, sorted_rows
 
 BASE = ["--size", "48", "--pairs-per-image", "2", "--eta", "0", "--workers", "1", "--batch-size", "1",
         "--modalities", "ir,depth,event", "--overlap-min", "0.2"]
 SHARD_BYTES = 120_000  # a few pairs of 48² per shard: several shards, sources cut across them
 SHARDED = [*BASE, "--output.layout", "shards", "--output.shard-bytes", SHARD_BYTES]
 N_DEMO = 4
-
-
-def layout_files(out) -> dict:
-    """Every file a shard layout holds besides the row files: shards, indices, staged pairs."""
-    got = {}
-    for parent in ("shards", ".staging", "pairs", "rejected"):
-        for f in sorted((out / parent).rglob("*")):
-            if f.is_file():
-                got[f.relative_to(out).as_posix()] = f.read_bytes()
-    return got
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +98,7 @@ def test_every_reader_reads_the_shards_as_the_folders(whole, folders, tmp_path):
 
 def test_homography_pairs_shard_and_read_as_their_folders(tmp_path):
     """A homography pair in the shard layout: no depth member, the loader's samples and verify
-    as the folder layout's; the MegaDepth-style exports refuse a shard layout in one line."""
+    as the folder layout's; the MegaDepth-style exports refuse it in one line, as in folders."""
     from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig
 
     args = [*BASE, "--synthesis", "homography"]
@@ -129,7 +119,7 @@ def test_homography_pairs_shard_and_read_as_their_folders(tmp_path):
     r = invoke("verify", tmp_path / "s")
     assert r.exit_code == 0, r.output
     r = invoke("export", tmp_path / "s", "--format", "roma", "--dest", tmp_path / "roma")
-    assert r.exit_code == 2 and "shard-layout dataset" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "homography-synthesis pairs" in r.output and "Traceback" not in r.output
 
 
 def test_format_1_pairs_shard_as_their_folder_files(tmp_path):
