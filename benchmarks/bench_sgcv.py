@@ -21,7 +21,6 @@ with the same ``--work`` and settings reuses them (the render job resumes).
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import tempfile
 import time
@@ -81,18 +80,15 @@ def render_with_sift(input_spec: str, out: Path, args: argparse.Namespace) -> No
 
 
 def load_pairs(out: Path) -> list[dict]:
-    """Every manifest row with its arrays: image0, image1 (H, W, 3) uint8, corr0to1 (H, W, 2), visible0 (H, W) bool."""
+    """Every manifest row with its arrays: image0, image1 (H, W, 3) uint8, corr0to1 (H, W, 2), visible0 (H, W) bool
+    (through ``read_pair``: either format, either layout)."""
+    from anymatch_warp.data.codec import read_pair
+    from anymatch_warp.data.format import read_manifest
+
     pairs = []
-    for line in (out / "manifest.jsonl").read_text().splitlines():
-        row = json.loads(line)
-        f = row["files"]
-        pairs.append({
-            "row": row,
-            "image0": cv2.cvtColor(cv2.imread(str(out / f["image0"])), cv2.COLOR_BGR2RGB),
-            "image1": cv2.cvtColor(cv2.imread(str(out / f["image1"])), cv2.COLOR_BGR2RGB),
-            "corr0to1": np.load(out / f["corr0to1"]),
-            "visible0": cv2.imread(str(out / f["visible0"]), cv2.IMREAD_GRAYSCALE) > 127,
-        })
+    for row in read_manifest(out):
+        a = read_pair(out, row, ["image0", "image1", "corr0to1", "visible0"])
+        pairs.append({"row": row, **a})
     pairs.sort(key=lambda p: p["row"]["pair_id"])  # the views of a source together, as the job verifies them
     return pairs
 
