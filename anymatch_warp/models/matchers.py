@@ -22,7 +22,8 @@ Backends:
       kept where forward and backward flow agree. Dense like RoMa, but an optical flow: it
       fails on large displacements (its PCK is then ~0 whatever the pair's quality), so it
       suits only small motions (``--difficulty easy``).
-    - ``"loftr"`` (:class:`LoftrMatcher`): kornia's LoFTR with weights from a local file.
+    - ``"loftr"`` (:class:`LoftrMatcher`): kornia's LoFTR with weights from a local file;
+      :meth:`LoftrMatcher.match_batch` matches B pairs per network call.
     - ``"roma"`` (:class:`RomaMatcher`): RoMa through the optional ``romatch`` package, with
       weights from local files.
     - ``"command"`` (:class:`CommandMatcher`): any external program, run on two image files,
@@ -587,34 +588,83 @@ class LoftrMatcher:
         self.model = load_loftr(weights, device=self.device)
         self.model.coarse_matching.thr = float(match_threshold)
 
-    def _prepare(self, image: np.ndarray, name: str):
+    def _prepare(self, images: np.ndarray, name: str):
+        """(B, 1, h, w) float32 gray [0, 1] on the device, and the scales (x, y) back to the input
+        frame: each image converted, resized and cropped on the host as one image alone."""
         import torch
 
-        g = _gray(as_rgb_uint8(image, name))
-        h, w = g.shape
-        scale = 1.0 if self.long_side is None else self.long_side / max(h, w)
-        nh, nw = max(8, int(round(h * scale))), max(8, int(round(w * scale)))
-        if (nh, nw) != (h, w):
-            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_AREA if nh * nw < h * w else cv2.INTER_LINEAR)
-        ch, cw = nh - nh % 8, nw - nw % 8
-        t = torch.from_numpy(np.ascontiguousarray(g[:ch, :cw])).float().div_(255.0)[None, None]
+        grays = []
+        for image in images:
+            g = _gray(as_rgb_uint8(image, name))
+            h, w = g.shape
+            scale = 1.0 if self.long_side is None else self.long_side / max(h, w)
+            nh, nw = max(8, int(round(h * scale))), max(8, int(round(w * scale)))
+            if (nh, nw) != (h, w):
+                g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_AREA if nh * nw < h * w else cv2.INTER_LINEAR)
+            grays.append(g[: nh - nh % 8, : nw - nw % 8])
+        t = torch.from_numpy(np.ascontiguousarray(np.stack(grays))).float().div_(255.0)[:, None]
         return t.to(self.device), w / nw, h / nh
 
-    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
-        """image0, image1: (H, W, 3) uint8 RGB (or gray), at least 8 × 8 → Matches."""
+    def match_batch(self, images0: Any, images1: Any) -> BatchMatches:
+        """Match B pairs in one LoFTR call on the matcher's device.
+
+        Args:
+            images0: (B, H0, W0, 3) uint8 RGB (or (B, H0, W0) gray, or float in [0, 1]), numpy or
+                torch; or one image (H0, W0, 3) shared by all pairs. At least 8 × 8.
+            images1: (B, H1, W1, 3), same dtypes.
+
+        Returns:
+            :class:`BatchMatches` on the matcher's device; pair b's rows in LoFTR's order, its
+            matches first. On the CPU pair b's matches are the ones :meth:`match` gives it alone
+            up to float32 rounding: torch picks its convolution and matrix kernels by the batch
+            size, so scores and sub-pixel positions may differ in the last bits, and a coarse match
+            whose score ties the threshold may come or go.
+        """
         import torch
 
-        t0, sx0, sy0 = self._prepare(image0, "image0")
-        t1, sx1, sy1 = self._prepare(image1, "image1")
+        b = to_numpy(images1)
+        if b.ndim not in (3, 4) or b.shape[0] == 0:
+            raise ShapeError("images1", "(B, H1, W1, 3) or (B, H1, W1) with B >= 1", b.shape)
+        n = b.shape[0]
+        a = to_numpy(images0)
+        if a.ndim == b.ndim - 1:  # one image 0 without a batch axis
+            a = a[None]
+        if a.ndim != b.ndim or a.shape[0] not in (1, n):
+            raise ShapeError("images0", f"(B, H0, W0, 3) with B={n}, or one image", a.shape)
+        t0, sx0, sy0 = self._prepare(a, "images0")
+        t1, sx1, sy1 = self._prepare(b, "images1")
         with torch.inference_mode():
             try:
-                out = self.model({"image0": t0, "image1": t1})
+                out = self.model({"image0": t0.expand(n, -1, -1, -1), "image1": t1})
             except Exception as exc:
                 raise ModelError(self.weights, f"LoFTR inference failed ({one_line_reason(exc)})") from None
-        k0 = out["keypoints0"].float().cpu().numpy().reshape(-1, 2) - 0.5
-        k1 = out["keypoints1"].float().cpu().numpy().reshape(-1, 2) - 0.5
-        conf = out["confidence"].float().cpu().numpy().reshape(-1)
-        return Matches(_rescale_points(k0, sx0, sy0), _rescale_points(k1, sx1, sy1), conf)
+        ids = out["batch_indexes"].long()
+        order = torch.argsort(ids, stable=True)
+        ids = ids[order]
+        counts = torch.bincount(ids, minlength=n)
+        slot = torch.arange(len(ids), device=ids.device) - (torch.cumsum(counts, 0) - counts)[ids]
+        rows = int(counts.max()) if n else 0
+
+        def padded(values, shape=()):
+            t = torch.zeros((n, rows, *shape), dtype=values.dtype, device=values.device)
+            t[ids, slot] = values[order]
+            return t
+
+        def to_input(kpts, sx, sy):  # kornia's frame (pixel centres at +0.5) → the input image's pixels
+            k = kpts.float() - 0.5
+            return torch.stack([(k[:, 0] + 0.5) * sx - 0.5, (k[:, 1] + 0.5) * sy - 0.5], dim=1)
+
+        valid = padded(torch.ones(len(ids), dtype=torch.bool, device=ids.device))
+        return BatchMatches(padded(to_input(out["keypoints0"], sx0, sy0), (2,)),
+                            padded(to_input(out["keypoints1"], sx1, sy1), (2,)),
+                            padded(out["confidence"].float()), valid)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
+        """image0, image1: (H, W, 3) uint8 RGB (or gray), at least 8 × 8 → Matches in LoFTR's
+        order (the batch of one of :meth:`match_batch`)."""
+        a, b = as_rgb_uint8(image0, "image0"), as_rgb_uint8(image1, "image1")
+        m = self.match_batch(a[None], b[None])
+        return Matches(*(t[0].cpu().numpy() for t in (m.kpts0, m.kpts1, m.confidence)))
 
 
 # ---- RoMa (romatch) ----------------------------------------------------------------------------

@@ -172,10 +172,10 @@ def sgcv_batch(images0: Any, images1: Any, corr0to1: Any, visible0: Any, matcher
                  config: SgcvConfig | None = None) -> list[Verdict]:
     """:func:`sgcv_pair` over a batch: one call for B pairs.
 
-    A matcher with ``match_batch`` (:class:`~anymatch_warp.models.matchers.KorniaSiftMatcher`)
-    matches all B pairs in one call on its device, and PCK is computed there too
-    (:func:`~anymatch_warp.metrics.pck_batch`, equal to :func:`sgcv_pair`'s scores); any other
-    matcher runs pair by pair on the host.
+    A matcher with ``match_batch`` (:class:`~anymatch_warp.models.matchers.KorniaSiftMatcher`,
+    :class:`~anymatch_warp.models.matchers.LoftrMatcher`) matches all B pairs in one call on its
+    device, and PCK is computed there too (:func:`~anymatch_warp.metrics.pck_batch`, equal to
+    :func:`sgcv_pair`'s scores of the same matches); any other matcher runs pair by pair on the host.
 
     Args:
         images0: (B, H, W, 3) uint8 RGB, or one (H, W, 3) image shared by all B views (numpy or torch).

@@ -160,6 +160,69 @@ def test_loftr_loads_local_weights_and_matches(tmp_path):
     assert m.kpts0[:, 0].max() < 88 and m.kpts0[:, 1].max() < 64
 
 
+@pytest.fixture(scope="module")
+def random_loftr(tmp_path_factory):
+    """kornia's LoFTR at a seeded random initialisation, saved and loaded as a local file; a zero
+    threshold keeps every mutual nearest neighbour of its flat scores."""
+    import kornia.feature
+    import torch
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("loftr") / "loftr.pth"
+    torch.save({"state_dict": kornia.feature.LoFTR(pretrained=None).state_dict()}, path)
+    return mm.LoftrMatcher(path, match_threshold=0.0, device="cpu")
+
+
+@pytest.mark.slow
+def test_loftr_match_batch_pair_b_is_the_pair_matched_alone(random_loftr):
+    """Pair b of a batch: the coarse matches of :meth:`match` on that pair alone, in its order
+    (kpts0 exactly: they are coarse cells), kpts1 and the scores up to float32 rounding (torch
+    picks its CPU kernels by the batch size): kpts1 within 1e-3 px, the scores within 1e-5."""
+    import torch
+
+    img0 = _astronaut(96)[:72, :90]  # cropped to 72 × 88 for the network
+    views1 = np.stack([np.roll(img0, k, axis=1) for k in (1, 2, 3, 5)])
+    got = random_loftr.match_batch(img0, views1)
+    assert got.kpts0.shape[:2] == got.valid.shape and len(got) == 4 and got.kpts0.dtype == torch.float32
+    # image 0 given once per pair: the same batch
+    each = random_loftr.match_batch(np.stack([img0] * 4), torch.from_numpy(views1))
+    for a, b in zip((got.kpts0, got.kpts1, got.confidence, got.valid), (each.kpts0, each.kpts1, each.confidence,
+                                                                         each.valid)):
+        assert torch.equal(a, b)
+    for b in range(4):
+        alone = random_loftr.match(img0, views1[b])
+        v = got.valid[b].numpy()
+        assert len(alone) > 5 and v.sum() == len(alone) and v[: len(alone)].all()  # its matches first
+        np.testing.assert_array_equal(got.kpts0[b].numpy()[v], alone.kpts0)
+        np.testing.assert_allclose(got.kpts1[b].numpy()[v], alone.kpts1, rtol=0, atol=1e-3)
+        np.testing.assert_allclose(got.confidence[b].numpy()[v], alone.confidence, rtol=0, atol=1e-5)
+        assert alone.kpts0[:, 0].max() < 88 and alone.kpts0[:, 1].max() < 72
+    with pytest.raises(ShapeError, match=r"^images0: expected \(B, H0, W0, 3\) with B=4"):
+        random_loftr.match_batch(np.stack([img0] * 2), views1)
+
+
+@pytest.mark.slow
+def test_loftr_sgcv_batch_gives_the_verdicts_of_sgcv_pair(random_loftr):
+    """sgcv_batch (one LoFTR call, PCK on the device) and sgcv_pair per pair: the same verdicts
+    and counts, the mean EPE within 1e-3 px (kpts1 as above)."""
+    from anymatch_warp.stages.sgcv import SgcvConfig, sgcv_batch, sgcv_pair
+
+    img0 = _astronaut(96)
+    Hs = [np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1]]) for dx, dy in ((0, 0), (2, 1), (8, 0), (3.5, -2.5))]
+    Hs.append(_H)
+    views1 = np.stack([cv2.warpPerspective(img0, H, (96, 96)) for H in Hs])
+    gts = [ev.homography_correspondence(H, (96, 96)) for H in Hs]
+    corr, vis = np.stack([g[0] for g in gts]), np.stack([g[1] for g in gts])
+    cfg = SgcvConfig(eta=0.8)  # random weights: PCK@5 between 0.6 and 0.97 on these pairs
+    batch = sgcv_batch(img0, views1, corr, vis, random_loftr, cfg)
+    alone = [sgcv_pair(img0, views1[b], corr[b], vis[b], random_loftr, cfg) for b in range(len(Hs))]
+    assert {v.kept for v in alone} == {True, False}
+    for got, want in zip(batch, alone):
+        assert (got.kept, got.pck, got.pck_at, got.n_matches, got.n_valid, got.matcher) == (
+            want.kept, want.pck, want.pck_at, want.n_matches, want.n_valid, want.matcher)
+        assert got.n_valid > 5 and abs(got.mean_epe - want.mean_epe) < 1e-3
+
+
 def test_loftr_weight_errors(tmp_path):
     import torch
 
