@@ -17,8 +17,9 @@ stage one call for the whole batch, in this order:
    device call for the harmonic fill; a network backend (LaMa, SD2) one ``fill_many`` call per
    source image, on all of its views in the overlap range, the images in parallel in the pool;
    OpenCV the views one by one in the pool).
-7. SGCV: the matcher on (image0, inpainted image1), PCK@τ ≥ η keeps the pair: one ``sgcv_batch``
-   call for a batched matcher (kornia-sift), per pair in the pool for the others (SIFT).
+7. SGCV: the matcher on (image0, inpainted image1), PCK@τ ≥ η keeps the pair: a batched matcher
+   (kornia-sift, LoFTR) one ``sgcv_batch`` call per source image, on all of its views in the
+   overlap range; the others (SIFT, RoMa) per pair in the pool.
 8. writer: atomic per-pair folders + manifest rows (``writer.DatasetWriter``), in the pool; with
    ``output.layout = shards`` staged pairs, packed into tar shards when the run completes.
 
@@ -34,10 +35,13 @@ The options: ``RenderConfig`` (``run/config.py``), a section per stage.
 Randomness: every image draws from its own generator ``default_rng([seed, stable_hash(key)])``
 in a fixed order (view parameters, then events, then inpainting seeds), and every batched stage
 computes each view as it would alone, so the dataset does not depend on batch size, worker count
-or order (on a given device). The network inpainters run per source image for that reason: the
-group a network computes is part of its result. The exceptions are the backends' own: the
-``kornia-sift`` matcher (its matches change in the last bits with its batch) and network backends
-(depth, normals, IR), which run on the whole batch and may give other bits in another batch.
+or order (on a given device). The network inpainters and the batched matchers run per source
+image for that reason: the group a network computes is part of its result, so it is all of the
+image's views in the overlap range, and a resumed image computes its finished views again (their
+fills, and their matches for a batched matcher) to verify the rest within the same group. The
+exceptions are the backends' own: the network backends of depth, normals and IR, which run on the
+whole batch and may give other bits in another batch, and ``kornia-sift`` on CUDA, whose matches
+are not reproducible from run to run (``KorniaSiftMatcher``).
 
 Where it runs: ``Renderer.start`` (discovery, the hub models fetched and verified (``model_refs``),
 ``exclude`` list, ``shard``, OUT, config.json),
@@ -595,16 +599,25 @@ class Renderer:
         image_of_pair = [i for i, _ in c.pairs]
         with_pairs = sorted(set(image_of_pair))  # the images with a pair to finish
         c.image_slot = {i: j for j, i in enumerate(with_pairs)}
+        batch_matcher = hasattr(backends.matcher, "match_batch")
+        # the rows inpainted and verified: the pairs', or where a network computes per source image
+        # (a network inpainter, a batched matcher) each image's group (:meth:`_image_groups`)
+        if batch_matcher or hasattr(backends.inpainter, "fill_many"):
+            group_rows, groups = self._image_groups(c, in_range)
+        else:
+            group_rows, groups = c.rows, None
+        # the pairs' places among the group rows (all of them but in a resumed image)
+        pick = None if group_rows == c.rows else [group_rows.index(r) for r in c.rows]
+        rows, computed, picked = np.asarray(c.rows), np.asarray(group_rows), pick
         if self.device_arrays:
             import torch
 
-            rows = torch.as_tensor(c.rows, device=images_in.device)
-            pairs_image = torch.as_tensor(image_of_pair, device=images_in.device)
-        else:
-            rows, pairs_image = np.asarray(c.rows), np.asarray(image_of_pair)
-        image1, valid1 = s.views.image1[rows], s.views.valid1[rows]
-        depth1 = None if s.views.depth1 is None else s.views.depth1[rows]
-        corr1to0, corr0to1, visible0 = s.views.corr1to0[rows], s.views.corr0to1[rows], s.views.visible0[rows]
+            rows, computed = (torch.as_tensor(x, device=images_in.device) for x in (rows, computed))
+            picked = None if pick is None else torch.as_tensor(pick, device=images_in.device)
+        image1, valid1 = s.views.image1[computed], s.views.valid1[computed]
+        depth1 = None if s.views.depth1 is None else s.views.depth1[computed]
+        corr1to0, corr0to1 = s.views.corr1to0[computed], s.views.corr0to1[computed]
+        visible0 = s.views.visible0[computed]
         if cfg.synthesis == "homography":  # view 0's modalities: the photo's depth, a nominal camera
             c.depth0, c.K0 = s.modality_depth0[c.rows], s.modality_K0[c.rows]
         else:
@@ -639,27 +652,28 @@ class Renderer:
 
         at[0] = "inpaint"
         with timed_stage(self.stats, "inpaint"):
-            if hasattr(backends.inpainter, "fill_many"):
-                filled, inpainted = self._inpaint_per_image(c, in_range, backends, pool)
-            else:
-                seeds = np.array([drawn[i].inpaint_seeds[v] for i, v in c.pairs])
-                filled, inpainted = self._inpaint(image1, ~valid1, seeds, [[k] for k in range(len(c.pairs))],
-                                                  backends, pool)
+            seeds = np.array([drawn[r // n].inpaint_seeds[r % n] for r in group_rows])
+            fill_groups = groups if hasattr(backends.inpainter, "fill_many") else [[k] for k in range(len(group_rows))]
+            filled, inpainted = self._inpaint(image1, ~valid1, seeds, fill_groups, backends, pool)
         # the ground truth without the inpainted pixels: here for the whole batch on the device, or
         # per pair in the pool on the host (CPU work that the pool's threads share)
-        c.masked = self.device_arrays or hasattr(backends.matcher, "match_batch")
+        c.masked = self.device_arrays or batch_matcher
         if c.masked:
             valid1, depth1, corr1to0, visible0 = masked_ground_truth(valid1, inpainted, depth1, corr1to0, corr0to1,
                                                                      visible0)
-        if hasattr(backends.matcher, "match_batch"):
+        if batch_matcher:
             from anymatch_warp.stages.sgcv import sgcv_batch
 
             at[0] = "verify"
             with timed_stage(self.stats, "verify"):
-                c.verdicts = sgcv_batch(images_in[pairs_image], filled, corr0to1, visible0, backends.matcher, cfg.sgcv)
-        c.host = {name: None if x is None else to_numpy(x) for name, x in (
-            ("image1", image1), ("valid1", valid1), ("depth1", depth1), ("corr1to0", corr1to0),
-            ("corr0to1", corr0to1), ("visible0", visible0), ("filled", filled), ("inpainted", inpainted))}
+                verdicts = [v for i, g in zip(with_pairs, groups)
+                            for v in sgcv_batch(images_in[i], filled[g], corr0to1[g], visible0[g], backends.matcher,
+                                                cfg.sgcv)]
+            c.verdicts = verdicts if pick is None else [verdicts[k] for k in pick]
+        arrays = {"image1": image1, "valid1": valid1, "depth1": depth1, "corr1to0": corr1to0, "corr0to1": corr0to1,
+                  "visible0": visible0, "filled": filled, "inpainted": inpainted}
+        c.host = {name: None if x is None else to_numpy(x if picked is None else x[picked])
+                  for name, x in arrays.items()}
         return c
 
     def _homographies(self, drawn: list["_Drawn"], images: np.ndarray, depths: np.ndarray):
@@ -684,28 +698,22 @@ class Renderer:
         return {index: (future, place) for group in groups
                 for future in [pool.submit(timed, group)] for place, index in enumerate(group)}
 
-    def _inpaint_per_image(self, c: "_Computed", in_range: list[bool], backends: Backends,
-                           pool: ThreadPoolExecutor) -> tuple[Any, Any]:
-        """(filled images, inpainted masks) of the batch's pairs from a network backend
-        (``fill_many``): one call per source image on all of its views in the overlap range, the
-        ones an earlier run finished too. A network's bits may change with the batch it computes,
-        and this group is the same whatever the batch size, the workers, a failed batch redone
-        image by image or a resumed run."""
-        n, views = self.config.pairs_per_image, c.samples.views
-        images_with_pairs = sorted({i for i, _ in c.pairs})
-        fill_rows = [i * n + v for i in images_with_pairs for v in range(n) if in_range[i * n + v]]
-        groups = [[k for k, r in enumerate(fill_rows) if r // n == i] for i in images_with_pairs]
-        index: Any = np.asarray(fill_rows)
-        if is_torch(views.image1):
-            import torch
-
-            index = torch.as_tensor(fill_rows, device=views.image1.device)
-        seeds = np.array([c.drawn[r // n].inpaint_seeds[r % n] for r in fill_rows])
-        filled, masks = self._inpaint(views.image1[index], ~views.valid1[index], seeds, groups, backends, pool)
-        if fill_rows != c.rows:  # a resumed image: its finished views were filled for the group only
-            pick = [fill_rows.index(r) for r in c.rows]
-            filled, masks = filled[pick], masks[pick]
-        return filled, masks
+    def _image_groups(self, c: "_Computed", in_range: list[bool]) -> tuple[list[int], list[slice]]:
+        """The rows (i·n + v) of every view in the overlap range of the batch's images with a pair
+        to finish, image by image, and each image's slice of them: the group a network inpainter
+        fills (``fill_many``) and a batched matcher verifies (``match_batch``) in one call. A
+        network's bits may change with the batch it computes; this group is every view of the
+        image that reaches these stages in an uninterrupted run (the views an earlier run
+        finished are computed again for it), so it is the same whatever the batch size, the
+        workers, a failed batch redone image by image or a resumed run."""
+        n = self.config.pairs_per_image
+        group_rows: list[int] = []
+        groups = []
+        for i in sorted({i for i, _ in c.pairs}):
+            start = len(group_rows)
+            group_rows += [i * n + v for v in range(n) if in_range[i * n + v]]
+            groups.append(slice(start, len(group_rows)))
+        return group_rows, groups
 
     def _inpaint(self, images: Any, holes: Any, seeds: np.ndarray, groups: list[list[int]], backends: Backends,
                  pool: ThreadPoolExecutor) -> tuple[Any, Any]:

@@ -1,6 +1,7 @@
 """The render job's batched engine (run/job.py): the same bytes whatever the batch size, the
-number of threads and where the batch's arrays live (a network inpainter too, per source image,
-and on resume), and bad input in one image of a batch failing that image only."""
+number of threads and where the batch's arrays live (a network inpainter and a batched matcher
+too, per source image, and on resume), and bad input in one image of a batch failing that image
+only."""
 
 import json
 import shutil
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from anymatch_warp.kernels.arrays import to_numpy
+from anymatch_warp.models.matchers import BatchMatches, SiftMatcher
 from anymatch_warp.run import job as job_module
 from anymatch_warp.run.job import RenderConfig, Renderer
 from anymatch_warp.stages.inpaint import masked_ground_truth
@@ -133,6 +136,99 @@ def test_lama_a_batch_redone_image_by_image_the_same_bytes(lama_reference, tmp_p
     assert [f[1] for f in result.failures] == ["views"]
     good = {k: v for k, v in file_contents(reference).items() if "scene-002" not in k}
     assert good and file_contents(tmp_path / "out") == good
+
+
+class _BatchShiftMatcher:
+    """A batched matcher stand-in: SIFT's matches of each pair, their view-1 points moved by up to
+    4 px in x by the mean colour of its whole batch of views 1: a matcher whose matches change
+    with the batch it computes, by far more than the last bits."""
+
+    name = "batch-shift"
+
+    def __init__(self):
+        self.sift = SiftMatcher()
+
+    def match_batch(self, images0, images1) -> BatchMatches:
+        views1 = to_numpy(images1)
+        views0 = np.broadcast_to(to_numpy(images0), views1.shape)
+        shift = 4.0 * (views1.mean(dtype=np.float64) / 255.0 * 40.0 % 1.0)
+        found = [self.sift.match(a, b) for a, b in zip(views0, views1)]
+        kpts0 = np.zeros((len(found), max(len(m) for m in found), 2), np.float32)
+        valid = np.zeros(kpts0.shape[:2], bool)
+        for b, m in enumerate(found):
+            kpts0[b, : len(m)], valid[b, : len(m)] = m.kpts0, True
+        kpts1 = kpts0 + np.float32([shift, 0.0])
+        confidence = valid.astype(np.float32)
+        return BatchMatches(*(torch.from_numpy(x) for x in (kpts0, kpts1, confidence, valid)))
+
+
+def _use_batch_matcher(monkeypatch) -> None:
+    load = job_module.load_backends
+
+    def with_batch_matcher(config, depth_mode):
+        backends = load(config, depth_mode)
+        backends.matcher = _BatchShiftMatcher()
+        backends.names["verify"] = backends.matcher.name
+        return backends
+
+    monkeypatch.setattr(job_module, "load_backends", with_batch_matcher)
+
+
+MATCHER_OPTIONS = {"write_rejected": True}  # every verified pair in the manifest: its verdict compared
+
+
+@pytest.fixture(scope="module")
+def matcher_reference(tmp_path_factory):
+    """A run verified by the batch-coupled matcher, batch size 1, one worker: its folder."""
+    out = tmp_path_factory.mktemp("batch-matcher") / "b1-w1"
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        _use_batch_matcher(monkeypatch)
+        result = render(out, config(1, 1, **MATCHER_OPTIONS))
+    assert result.stats.kept > 0 and result.stats.rejected > 0
+    rows = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    assert {r["backends"]["verify"] for r in rows} == {"batch-shift"}
+    # images with both views verified: their matches are those of a batch of two
+    assert any(sum(r["sample_id"] == row["sample_id"] for r in rows) == 2 for row in rows)
+    return out
+
+
+@pytest.mark.parametrize(("batch_size", "workers", "device_arrays"), [(3, 1, None), (1, 2, None), (3, 2, None),
+                                                                       (3, 2, True)])
+def test_batched_matcher_the_same_bytes_whatever_the_batch_size_and_workers(matcher_reference, tmp_path, monkeypatch,
+                                                                            batch_size, workers, device_arrays):
+    """One matcher call per source image: a batch-coupled matcher gives the same verdicts."""
+    _use_batch_matcher(monkeypatch)
+    render(tmp_path / "out", config(batch_size, workers, **MATCHER_OPTIONS), device_arrays=device_arrays)
+    same_dataset(matcher_reference, tmp_path / "out")
+
+
+def test_batched_matcher_the_same_bytes_when_a_resumed_run_redoes_one_view_of_an_image(matcher_reference, tmp_path,
+                                                                                      monkeypatch):
+    """A run killed after one view of an image was written: the rerun verifies the other view
+    with the finished one beside it, as the first run did."""
+    _use_batch_matcher(monkeypatch)
+    out = tmp_path / "out"
+    shutil.copytree(matcher_reference, out)
+    lines = (out / "manifest.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    both = next(r["sample_id"] for r in rows if sum(x["sample_id"] == r["sample_id"] for x in rows) == 2)
+    drop = next(k for k, r in enumerate(rows) if r["sample_id"] == both and r["view_index"] == 1)
+    (out / "manifest.jsonl").write_text("".join(line + "\n" for k, line in enumerate(lines) if k != drop))
+    result = render(out, config(3, 2, **MATCHER_OPTIONS))
+    assert result.stats.pairs_written == 1
+    same_dataset(matcher_reference, out)
+
+
+def test_batched_matcher_a_batch_redone_image_by_image_the_same_bytes(matcher_reference, tmp_path, monkeypatch):
+    """The batch of 6 fails at scene-002's views and is redone image by image: the other images'
+    verdicts are the ones of a clean run."""
+    _use_batch_matcher(monkeypatch)
+    _spoil_scene_2(monkeypatch)
+    result = Renderer(f"demo:{N_DEMO}", tmp_path / "out", config(N_DEMO, 2, **MATCHER_OPTIONS)).run()
+    assert [f[1] for f in result.failures] == ["views"]
+    good = {k: v for k, v in file_contents(matcher_reference).items() if "scene-002" not in k}
+    assert good and file_contents(tmp_path / "out") == good
+    assert sorted_rows(tmp_path / "out") == [r for r in sorted_rows(matcher_reference) if "scene-002" not in r]
 
 
 @pytest.mark.gpu
