@@ -438,6 +438,8 @@ def masked_ground_truth(valid1: Any, inpainted: Any, depth1: Any, corr1to0: Any,
         valid1, inpainted: (B, H1, W1) bool, the rendered mask and the inpainted (dilated) holes.
         depth1: (B, H1, W1) float32, or None (homography pairs: no depth); corr1to0: (B, H1, W1, 2)
             float32; corr0to1: (B, H, W, 2) float32; visible0: (B, H, W) bool (``synthesize_views``).
+            depth1, corr1to0, or corr0to1 with visible0, may be None where the caller does not
+            want that result (a reader deriving some arrays only): its result is then None.
 
     Returns:
         (valid1 & ~inpainted, depth1 with 0 outside it, corr1to0 with NaN outside it, visible0
@@ -453,8 +455,10 @@ def masked_ground_truth(valid1: Any, inpainted: Any, depth1: Any, corr1to0: Any,
     else:
         where, rint, nan, zero = np.where, np.rint, np.float32(np.nan), np.float32(0)
         batch = np.arange(valid.shape[0])[:, None, None]
-    corr1to0 = where(valid[..., None], corr1to0, nan)
+    corr1to0 = None if corr1to0 is None else where(valid[..., None], corr1to0, nan)
     depth1 = None if depth1 is None else where(valid, depth1, zero)
+    if corr0to1 is None or visible0 is None:
+        return valid, depth1, corr1to0, None
     h1, w1 = valid.shape[1:]
     q = rint(corr0to1)
     x, y = q[..., 0], q[..., 1]

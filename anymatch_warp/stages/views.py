@@ -91,6 +91,9 @@ class ViewSynthesis:
     visible0: (B, H, W) bool, True where the view-0 pixel lands in view 1 and is the surface seen there.
     overlap0: (B,) float64, visible0 pixels over pixels with depth0 > 0.
     overlap1: (B,) float64, valid1 pixels over all view-1 pixels.
+
+    A renderer call with ``view0_maps=False`` skips the view-0 pass: corr0to1, visible0 and the
+    overlaps are then None.
     """
 
     image1: Any
@@ -104,8 +107,10 @@ class ViewSynthesis:
 
     def view(self, k: int) -> "ViewSynthesis":
         """The k-th view, without the batch axis (overlaps become Python floats)."""
-        fields = {f.name: getattr(self, f.name)[k] for f in dataclasses.fields(self)}
-        fields["overlap0"], fields["overlap1"] = float(fields["overlap0"]), float(fields["overlap1"])
+        fields = {f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[k]
+                  for f in dataclasses.fields(self)}
+        for name in ("overlap0", "overlap1"):
+            fields[name] = None if fields[name] is None else float(fields[name])
         return ViewSynthesis(**fields)
 
 
@@ -251,10 +256,13 @@ class ViewRenderer:
 
     def synthesize(self, image: Any, depth0: Any, K0: Any, K1: Any, T_0to1: Any, *,
                    size1: tuple[int, int] | None = None, edge_rtol: float = 0.04, near: float = 1e-3,
-                   visibility_rtol: float = 1e-2, out: ViewSynthesis | None = None) -> ViewSynthesis:
+                   visibility_rtol: float = 1e-2, out: ViewSynthesis | None = None,
+                   view0_maps: bool = True) -> ViewSynthesis:
         """Render B novel views of one source view's mesh (:func:`synthesize_views` documents the
         arguments and the result). ``out``: a ViewSynthesis of this call's shapes and kinds (say
-        an earlier result) to write into and return, instead of fresh arrays."""
+        an earlier result) to write into and return, instead of fresh arrays. ``view0_maps``:
+        False skips the view-0 pass (corr0to1, visible0 and the overlaps are then None; the
+        other fields are the same bits), for a caller that needs view 1's maps alone."""
         as_torch = is_torch(image) or is_torch(depth0)
         if not is_torch(depth0):
             depth0 = _check_depth(depth0, "depth0")
@@ -271,7 +279,7 @@ class ViewRenderer:
         image, is_uint8 = _check_image(image, n_views, height, width)
         k0_w, pose_w, k1_w, _, _ = self._upload(n_views, k0, pose, k1, None, None)
         attributes, depth_in = self._device_inputs(image, depth0, as_torch)
-        outputs = _Outputs(self.device, as_torch, out)
+        outputs = _Outputs(self.device, as_torch, out, view0_maps=view0_maps)
         self._buffers(n_views, height, width, size1)
         geometry.grid_from_depth(depth_in, k0_w, pose_w, k1_w, rtol=edge_rtol, device=self.device,
                                  out=(self._vertices, self._cells))
@@ -282,7 +290,7 @@ class ViewRenderer:
     def sample(self, image: Any, depth_rel: Any, alpha: Any, beta: Any, K: Any, T_0to1: Any, *,
                eps: float = 1e-6, edge_rtol: float = 0.04, near: float = 1e-3,
                visibility_rtol: float = 1e-2, out: ViewSynthesis | None = None,
-               out_depth0: Any = None) -> tuple[Any, ViewSynthesis]:
+               out_depth0: Any = None, view0_maps: bool = True) -> tuple[Any, ViewSynthesis]:
         """The paper's view transformation with the depth perturbation (eq. 1) fused into the mesh
         launch: B views of one relative depth map, each with its own α, β, K (= K0 = K1) and pose.
 
@@ -293,6 +301,7 @@ class ViewRenderer:
                 pixels; T_0to1: (B, 4, 4) poses.
             out, out_depth0: optional arrays to write the views and the perturbed depth into
                 (the kinds and shapes this call returns: say an earlier call's results).
+            view0_maps: False skips the view-0 pass (as in ``synthesize``).
 
         Returns:
             (depth0, views): (B, H, W) float32 perturbed z-depth of view 0 (numpy, or torch for
@@ -300,13 +309,14 @@ class ViewRenderer:
             ``synthesize(image, depth0, K, K, T_0to1)``.
         """
         depth0, views, check = self._sample(image, depth_rel, alpha, beta, K, T_0to1, eps=eps, edge_rtol=edge_rtol,
-                                            near=near, visibility_rtol=visibility_rtol, out=out, out_depth0=out_depth0)
+                                            near=near, visibility_rtol=visibility_rtol, out=out, out_depth0=out_depth0,
+                                            view0_maps=view0_maps)
         check()
         return depth0, views
 
     def _sample(self, image: Any, depth_rel: Any, alpha: Any, beta: Any, K: Any, T_0to1: Any, *, eps: float,
                 edge_rtol: float, near: float, visibility_rtol: float, out: ViewSynthesis | None = None,
-                out_depth0: Any = None, drawn: bool = False) -> tuple[Any, ViewSynthesis, Any]:
+                out_depth0: Any = None, drawn: bool = False, view0_maps: bool = True) -> tuple[Any, ViewSynthesis, Any]:
         """``sample`` but for the depth check, returned as a callable to call once the caller's host
         work is done (it waits for the device and raises for bad depth); ``drawn``: K (B, 3, 3)
         and T_0to1 (B, 4, 4) are float64 arrays that ``_draw_view_arrays`` made (valid by
@@ -335,7 +345,7 @@ class ViewRenderer:
         image, is_uint8 = _check_image(image, n_views, height, width)
         k_w, pose_w, _, alpha_w, beta_w = self._upload(n_views, k, pose, None, a, b)
         attributes, rel_in = self._device_inputs(image, d_rel, as_torch)
-        outputs = _Outputs(self.device, as_torch, out, out_depth0)
+        outputs = _Outputs(self.device, as_torch, out, out_depth0, view0_maps=view0_maps)
         depth0 = outputs.make_depth0((n_views, height, width))
         self._buffers(n_views, height, width, (height, width))
         geometry.grid_from_relative_depth(rel_in, alpha_w, beta_w, k_w, pose_w, k_w, eps=eps, rtol=edge_rtol,
@@ -374,10 +384,11 @@ class ViewRenderer:
         # the outputs are made while the device rasterises
         outputs.make_views(int(depth_in.shape[0]), size0, size1, int(attributes.shape[-1]), is_uint8)
         raster.resolve_pixels(self._keys, self._vertices, attributes, device=d, out=outputs.pixels)
-        raster.resolve_source_visibility(self._keys, self._vertices, self._cells, near=near, rtol=visibility_rtol,
-                                         device=d, out=outputs.source)
-        raster.view_overlaps(outputs.pixels.valid, outputs.source[1], depth_in, counts=self._counts, device=d,
-                             out=outputs.overlaps)
+        if outputs.view0_maps:
+            raster.resolve_source_visibility(self._keys, self._vertices, self._cells, near=near, rtol=visibility_rtol,
+                                             device=d, out=outputs.source)
+            raster.view_overlaps(outputs.pixels.valid, outputs.source[1], depth_in, counts=self._counts, device=d,
+                                 out=outputs.overlaps)
         return outputs.result()
 
 
@@ -385,14 +396,19 @@ class _Outputs:
     """One call's output arrays: the ``wp.array``s the kernels write (``pixels``, ``source``,
     ``overlaps``, ``depth0_array``) and the caller's arrays they are (torch: the same memory) or
     become (numpy: host copies, or ``out``'s arrays filled). Made in two steps, the perturbed
-    depth before the mesh launch and the views' arrays while the device rasterises."""
+    depth before the mesh launch and the views' arrays while the device rasterises. Without
+    ``view0_maps``, the view-0 pass's arrays (corr0to1, visible0, the overlaps) are not made and
+    the result has None for them (``out``'s are left as they are)."""
 
     _FIELDS = ("image1", "valid1", "depth1", "corr1to0", "corr0to1", "visible0", "overlap0", "overlap1")
+    _VIEW0_FIELDS = ("corr0to1", "visible0", "overlap0", "overlap1")
 
-    def __init__(self, device: Any, as_torch: bool, out: ViewSynthesis | None = None, out_depth0: Any = None):
+    def __init__(self, device: Any, as_torch: bool, out: ViewSynthesis | None = None, out_depth0: Any = None, *,
+                 view0_maps: bool = True):
         if out is not None and not isinstance(out, ViewSynthesis):
             raise ShapeError("out", "a ViewSynthesis", type(out).__name__)
         self.device, self.as_torch, self.out, self.out_depth0 = device, as_torch, out, out_depth0
+        self.view0_maps = bool(view0_maps)
         self.tensors: dict[str, Any] = {}
         self.arrays: dict[str, wp.array] = {}
         self.depth0_array: wp.array | None = None
@@ -439,11 +455,11 @@ class _Outputs:
             "overlap1": ((n_views,), np.float64, wp.float64),
         }
         a = {name: self._make(name, *spec, None if self.out is None else getattr(self.out, name))
-             for name, spec in specs.items()}
+             for name, spec in specs.items() if self.view0_maps or name not in self._VIEW0_FIELDS}
         self.pixels = raster.ResolvedPixels(valid=a["valid1"], depth=a["depth1"], corr=a["corr1to0"],
                                             attributes=a["image1"])
-        self.source = (a["corr0to1"], a["visible0"])
-        self.overlaps = (a["overlap0"], a["overlap1"])
+        self.source = (a.get("corr0to1"), a.get("visible0"))
+        self.overlaps = (a.get("overlap0"), a.get("overlap1"))
 
     def _host(self, name: str) -> Any:
         if self.as_torch:
@@ -461,7 +477,7 @@ class _Outputs:
         return self._host("depth0")
 
     def result(self) -> ViewSynthesis:
-        views = ViewSynthesis(*(self._host(name) for name in self._FIELDS))
+        views = ViewSynthesis(*(self._host(name) if name in self.arrays else None for name in self._FIELDS))
         return self.out if self.out is not None else views
 
 

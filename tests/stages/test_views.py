@@ -283,6 +283,36 @@ def test_renderer_fuses_the_perturbation_bit_for_bit(device, rng):
     assert fused.valid1.dtype == np.bool_ and fused.image1.dtype == np.uint8
 
 
+def test_renderer_without_the_view0_pass_gives_view1_alike(device, rng):
+    """``view0_maps=False`` (a reader that needs view 1's maps alone): the same bits of image1,
+    valid1, depth1, corr1to0 (and the perturbed depth) as the full call, None for the view-0
+    pass's corr0to1, visible0 and overlaps; ``out``'s view-0 arrays are left as they are."""
+    from anymatch_warp.stages.views import ViewRenderer
+
+    h, w, n = 29, 33, 3
+    depth_rel = rng.uniform(0.3, 1.0, (h, w)).astype(np.float32)
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    alpha, beta = np.full(n, 1.2, np.float32), np.full(n, 0.1, np.float32)
+    K = np.stack([intrinsics_from_focal(0.7, h, w)] * n)
+    T = np.stack([pose((1, -2, 0.5 * k), (0.05 * k, 0, 0.1)) for k in range(n)])
+    renderer = ViewRenderer(device)
+    depth0, full = renderer.sample(image, depth_rel, alpha, beta, K, T)
+    depth0_part, part = renderer.sample(image, depth_rel, alpha, beta, K, T, view0_maps=False)
+    plain = renderer.synthesize(image, depth0, K, K, T, view0_maps=False)
+    assert np.array_equal(depth0_part, depth0)
+    for views in (part, plain):
+        for name in ("image1", "valid1", "depth1", "corr1to0"):
+            a, b = getattr(full, name), getattr(views, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), name
+        assert views.corr0to1 is views.visible0 is views.overlap0 is views.overlap1 is None
+    one = part.view(1)
+    assert np.array_equal(one.depth1, full.depth1[1]) and one.visible0 is None and one.overlap0 is None
+    kept = full.visible0.copy()
+    full.visible0[...] = ~kept
+    got = renderer.synthesize(image, depth0, K, K, T, out=full, view0_maps=False)
+    assert got is full and np.array_equal(full.visible0, ~kept)
+
+
 def test_renderer_reuses_its_buffers_across_shapes(device, rng):
     """One renderer over calls of other shapes gives what a fresh renderer gives, and its outputs
     are the caller's (a later call does not overwrite an earlier result)."""
