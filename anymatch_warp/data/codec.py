@@ -85,14 +85,20 @@ def png_bytes(image: np.ndarray, name: str = "image") -> bytes:
 
 def png_array(data: bytes, where: str) -> np.ndarray:
     """PNG bytes → (H, W, 3|4) uint8 RGB(A) or (H, W) uint8; InputError naming ``where``."""
+    a = _png_decoded(data, where)
+    if a.ndim == 3 and a.shape[2] in (3, 4):  # OpenCV's channel order is BGR(A); one SIMD pass
+        return cv2.cvtColor(a, cv2.COLOR_BGR2RGB if a.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+    return np.ascontiguousarray(a)
+
+
+def _png_decoded(data: bytes, where: str) -> np.ndarray:
+    """PNG bytes → the uint8 array as OpenCV decodes it (channels B, G, R[, A])."""
     a = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if a is None:
         raise InputError(where, "not a readable PNG")
     if a.dtype != np.uint8:
         raise InputError(where, f"expected an 8-bit PNG, got {a.dtype}")
-    if a.ndim == 3:
-        a = a[..., [2, 1, 0, 3][: a.shape[2]]]
-    return np.ascontiguousarray(a)
+    return a
 
 
 def _planes(values: np.ndarray) -> bytes:
@@ -102,8 +108,12 @@ def _planes(values: np.ndarray) -> bytes:
 
 
 def _unplanes(data: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    """:func:`_planes`' inverse: (N,) ``dtype`` items, a fresh writable array."""
     b = np.frombuffer(data, np.uint8).reshape(dtype.itemsize, n)
-    return np.ascontiguousarray(b.T).view(dtype).reshape(n)
+    if dtype.itemsize == 1 or n == 0 or n >= 2**31:
+        return np.array(b.T, order="C").view(dtype).reshape(n)
+    # interleaving byte planes is what cv2.merge does, some 30 times faster than numpy's transpose
+    return cv2.merge(list(b)).reshape(n, dtype.itemsize).view(dtype).reshape(n)
 
 
 _UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
@@ -125,12 +135,15 @@ def _unsection(spec: dict, data: bytes, where: str) -> np.ndarray:
     dtype = np.dtype(spec["dtype"])
     shape = tuple(int(v) for v in spec["shape"])
     n = int(np.prod(shape, dtype=np.int64))
-    raw = zlib.decompress(data)
+    # the expected size as the first buffer (half the time of growing one), within what deflate
+    # can expand these bytes to (at most 1032:1), so a bad header cannot ask for any amount
+    raw = zlib.decompress(data, bufsize=max(1, min(n * dtype.itemsize, 1032 * len(data) + 1024)))
     if len(raw) != n * dtype.itemsize:
         raise InputError(where, f"section of {len(raw)} bytes, expected {n * dtype.itemsize}")
     u = _unplanes(raw, np.dtype(_UINT[dtype.itemsize]), n)
     if spec["delta"] and n:
-        u = np.cumsum(u.reshape(shape[0] if len(shape) > 1 else 1, -1), axis=1, dtype=u.dtype)
+        rows = u.reshape(shape[0] if len(shape) > 1 else 1, -1)
+        np.cumsum(rows, axis=1, dtype=u.dtype, out=rows)  # in place: u is fresh
     return u.reshape(shape).view(dtype)
 
 
@@ -495,25 +508,34 @@ def pair_arrays(members: PairMembers | Mapping[str, bytes | Path], names: Iterab
         return {n: _read_v1(m, n) for n in names}
     if version != 2:
         raise m.error(META_MEMBER, f"format_version {version!r} is not supported")
+    stored = {n for n in names if OVERRIDE_MEMBERS.get(n) in m}  # the writer's check found a difference
+    to_derive = [n for n in dict.fromkeys(names) if n in DERIVED_NAMES and n not in stored]
+    # meta.json and image0 are decoded once where both the caller and the derivation need them
+    meta = m.decode(META_MEMBER, _meta) if "meta" in names or to_derive else None
+    image0 = _read_image(m, "image0") if "image0" in names and to_derive else None
+    derived = derive_pair(m, to_derive, meta=meta, image0=image0) if to_derive else {}
     out: dict[str, Any] = {}
-    derived: dict[str, Any] | None = None
     for n in names:
-        member = OVERRIDE_MEMBERS.get(n)
         if n == "meta":
-            out[n] = m.decode(META_MEMBER, _meta)
+            out[n] = meta
         elif n == "events0":
             out[n] = m.decode(EVENTS_MEMBER, events_stream)
-        elif member is not None and member in m:  # stored as it is: the writer's check found a difference
-            out[n] = _read_member(m, member, n)
+        elif n in stored:
+            out[n] = _read_member(m, OVERRIDE_MEMBERS[n], n)
         elif n in DERIVED_NAMES:
-            if derived is None:
-                derived = derive_pair(m)
             if n not in derived:
                 raise m.error(META_MEMBER, f"a homography pair has no {n}")
             out[n] = derived[n]
+        elif n == "image0" and image0 is not None:
+            out[n] = image0
         else:
-            out[n] = m.decode(file_name(n), lambda b, w: _rgb(png_array(b, w), w))
+            out[n] = _read_image(m, n)
     return out
+
+
+def _read_image(m: PairMembers, name: str) -> np.ndarray:
+    """Image ``name`` of the pair's members: (S, S, 3) uint8 RGB (a grey file replicated)."""
+    return m.decode(file_name(name), lambda b, w: _rgb(png_array(b, w), w))
 
 
 def _read_member(m: PairMembers, member: str, name: str) -> Any:
@@ -548,19 +570,38 @@ def _read_v1(m: PairMembers, name: str) -> Any:
     return m.decode(member, array)
 
 
-def derive_pair(m: PairMembers) -> dict[str, np.ndarray]:
+def derive_pair(m: PairMembers, names: Iterable[str] = DERIVED_NAMES, *, meta: Mapping[str, Any] | None = None,
+                image0: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Format 2's derived arrays (:data:`DERIVED_NAMES`), by re-running the view synthesis of
     ``stages.views`` on Warp's CPU device from the stored depth, camera and settings, or for a
     homography pair (``derive.source`` "homography") ``stages.homography``'s float64 warp of
-    image0 by the stored ``H_0to1`` (no depth0/depth1: a homography pair has none)."""
+    image0 by the stored ``H_0to1`` (no depth0/depth1: a homography pair has none).
+
+    Args:
+        m: the pair's members.
+        names: the derived arrays wanted (default all); only the work they need is done (the
+            renderer's view-0 pass only for corr0to1 or visible0, the masking only of the
+            masked arrays wanted), and each is the same bits as when all are derived.
+        meta, image0: the pair's meta.json content and its image0 ((S, S, 3) uint8 RGB), where
+            the caller has decoded them already.
+
+    Returns:
+        name → array, for ``names`` (a homography pair: without depth0 and depth1).
+    """
     from anymatch_warp.stages.inpaint import masked_ground_truth
 
-    meta = m.decode(META_MEMBER, _meta)
+    names = list(dict.fromkeys(names))
+    want = set(names)
+    if want - set(DERIVED_NAMES):
+        raise ValueError(f"not derived arrays: {sorted(want - set(DERIVED_NAMES))}; derived: {list(DERIVED_NAMES)}")
+    if meta is None:
+        meta = m.decode(META_MEMBER, _meta)
     settings = meta.get("derive")
     if not isinstance(settings, dict) or settings.get("source") not in ("depth_rel", "depth0", "homography"):
         raise m.error(META_MEMBER, "no 'derive' object with source depth_rel, depth0 or homography")
-    image0 = m.decode(file_name("image0"), lambda b, w: _rgb(png_array(b, w), w))
-    fill = m.decode(FILL_MEMBER, png_array)
+    if image0 is None:
+        image0 = _read_image(m, "image0")
+    fill = m.decode(FILL_MEMBER, _png_decoded)  # B, G, R, A: its channels are reordered only where used
     size = image0.shape[:2]
     if fill.shape != (*size, 4):
         raise m.error(FILL_MEMBER, f"expected an RGBA image of {size}, got shape {fill.shape}")
@@ -568,23 +609,31 @@ def derive_pair(m: PairMembers) -> dict[str, np.ndarray]:
     if settings["source"] == "homography":
         view = _homography_view(m, meta, image0)
     else:
-        view, depth0 = _rendered_view(m, meta, settings, image0)
-    inpainted = fill[..., 3] > 0
-    one = lambda a: None if a is None else np.asarray(a)[None]  # noqa: E731 (a batch of one)
+        view, depth0 = _rendered_view(m, meta, settings, image0, view0_maps=bool(want & {"corr0to1", "visible0"}))
+    alpha = cv2.extractChannel(fill, 3)
+    inpainted = alpha > 0
+
+    def wanted(name: str, a: Any) -> np.ndarray | None:  # a batch of one, where ``name`` needs it
+        return None if a is None or name not in want else np.asarray(a)[None]
+
     valid1, depth1, corr1to0, visible0 = (None if a is None else a[0] for a in masked_ground_truth(
-        one(view.valid1), inpainted[None], one(view.depth1), one(view.corr1to0), one(view.corr0to1),
-        one(view.visible0)))
-    image1 = np.where(inpainted[..., None], fill[..., :3], view.image1)
-    out = {"image1": image1, "image1_raw": view.image1, "valid1": valid1, "visible0": visible0,
-           "corr1to0": corr1to0, "corr0to1": np.asarray(view.corr0to1, np.float32)}
+        np.asarray(view.valid1)[None], inpainted[None], wanted("depth1", view.depth1),
+        wanted("corr1to0", view.corr1to0), wanted("visible0", view.corr0to1), wanted("visible0", view.visible0)))
+    out = {"valid1": valid1, "depth1": depth1, "corr1to0": corr1to0, "visible0": visible0, "image1_raw": view.image1}
+    if "image1" in want:  # image1_raw with the fill's pixels where its alpha is > 0 (the inpainted ones)
+        image1 = np.array(view.image1, np.uint8, order="C")
+        out["image1"] = cv2.copyTo(cv2.cvtColor(fill, cv2.COLOR_BGRA2RGB), alpha, image1)
+    if "corr0to1" in want:
+        out["corr0to1"] = np.asarray(view.corr0to1, np.float32)
     if depth0 is not None:
-        out |= {"depth0": np.asarray(depth0, np.float32), "depth1": depth1}
-    return out
+        out["depth0"] = np.asarray(depth0, np.float32)
+    return {n: out[n] for n in names if out.get(n) is not None}
 
 
 def _rendered_view(m: PairMembers, meta: Mapping[str, Any], settings: Mapping[str, Any],
-                   image0: np.ndarray) -> tuple[Any, np.ndarray]:
-    """(the ViewSynthesis of view 0, depth0 (S, S) float32) re-rendered on the CPU."""
+                   image0: np.ndarray, *, view0_maps: bool = True) -> tuple[Any, np.ndarray]:
+    """(the ViewSynthesis of view 0, depth0 (S, S) float32) re-rendered on the CPU; without
+    ``view0_maps``, its corr0to1, visible0 and overlaps are None (the renderer skips that pass)."""
     from anymatch_warp.stages.views import renderer_for
 
     K0, K1, T = meta_matrices(meta, m.place(META_MEMBER))
@@ -597,11 +646,11 @@ def _rendered_view(m: PairMembers, meta: Mapping[str, Any], settings: Mapping[st
             alpha = np.array([settings["alpha"]], np.float32)
             beta = np.array([settings["beta"]], np.float32)
             depth0, views = renderer.sample(image0, depth_rel, alpha, beta, K0[None], T[None],
-                                            eps=float(settings["eps"]), **options)
+                                            eps=float(settings["eps"]), view0_maps=view0_maps, **options)
             depth0 = depth0[0]
         else:
             depth0 = m.decode("depth0.amz", lambda b, w: float_map(b, w, size))
-            views = renderer.synthesize(image0, depth0[None], K0, K1, T, **options)
+            views = renderer.synthesize(image0, depth0[None], K0, K1, T, view0_maps=view0_maps, **options)
     except (KeyError, TypeError, ValueError) as exc:
         raise m.error(META_MEMBER, f"unusable 'derive' settings ({type(exc).__name__}: {exc})") from None
     return views.view(0), depth0

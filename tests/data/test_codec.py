@@ -85,6 +85,46 @@ def test_format_2_derives_exactly_what_the_render_job_wrote(demo_dataset, demo_v
         assert not any(n.endswith(".npy") for n in row2["files"].values())
 
 
+@pytest.mark.parametrize("names", [
+    ["image1", "valid1", "depth0", "depth1"],  # the loader's, without corr
+    ["image1", "valid1", "depth0", "depth1", "corr1to0", "corr0to1", "image0", "meta"],  # with corr
+    ["visible0"], ["corr0to1", "image1_raw"], ["image1_raw", "image1", "image0_ir"], ["depth1", "depth1"],
+])
+def test_format_2_derives_a_subset_as_the_same_bits(demo_dataset, demo_v1, names):
+    """Asked for some arrays, the reader does only their work (no view-0 pass without corr0to1 or
+    visible0, image0 decoded once) and gives each the bits it has among all of them."""
+    from collections import Counter
+
+    rows1 = {r["pair_id"]: r for r in read_manifest(demo_v1)}
+    for row in read_manifest(demo_dataset)[:3]:
+        whole = codec.read_pair(demo_v1, rows1[row["pair_id"]], [*EVERY_ARRAY, "meta"])
+        reads = Counter()
+        paths = {p.name: p for p in (demo_dataset / rel for rel in row["files"].values())}
+        members = codec.PairMembers({name: lambda n=name, p=p: reads.update([n]) or p.read_bytes()
+                                     for name, p in paths.items()}, pair_id=row["pair_id"])
+        part = codec.pair_arrays(members, names, version=2)
+        assert list(part) == list(dict.fromkeys(names))
+        assert max(reads.values()) == 1, reads  # image0 and meta.json too, wanted by both
+        for name in names:
+            if name == "meta":
+                assert part[name]["pair_id"] == row["pair_id"]
+            else:
+                assert _same(part[name], whole[name]), (row["pair_id"], name)
+    members = codec.members_of_row(demo_dataset, read_manifest(demo_dataset)[0])
+    with pytest.raises(ValueError, match="image0"):
+        codec.derive_pair(members, ["image0"])
+
+
+def test_amz_sections_of_every_width_round_trip(rng):
+    """Byte planes of 1, 2, 4 and 8-byte items, delta-coded or not, odd lengths and none."""
+    for dtype in (np.int8, np.uint16, np.float32, np.float64):
+        for shape in ((0,), (1,), (3,), (5, 7), (2, 3, 4), (4, 0)):
+            a = rng.integers(0, 256, (*shape, np.dtype(dtype).itemsize), dtype=np.uint8).view(dtype).reshape(shape)
+            for delta in ((), ("a",)):
+                back, _ = codec.amz_arrays(codec.amz_bytes({"a": a}, delta=delta), "t.amz")
+                assert back["a"].dtype == a.dtype and back["a"].tobytes() == a.tobytes(), (dtype, shape, delta)
+
+
 def test_format_2_stores_shared_members_once(demo_dataset):
     rows = read_manifest(demo_dataset)
     by_source: dict = {}
