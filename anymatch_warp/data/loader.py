@@ -307,8 +307,14 @@ def _image1_file(record: PairRecord) -> str:
 
 
 def _to_chw(image: np.ndarray) -> torch.Tensor:
-    t = torch.from_numpy(image).float().div_(255.0)
-    return t[None] if t.ndim == 2 else t.permute(2, 0, 1).contiguous()
+    """(H, W[, C]) uint8 → (C, H, W) float32 in [0, 1] (x / 255), contiguous."""
+    if image.ndim == 2:
+        return torch.from_numpy(image).float().div_(255.0)[None]
+    # each channel converted straight into its plane: one pass, no float (H, W, C) to transpose
+    out = torch.empty((image.shape[2], *image.shape[:2]), dtype=torch.float32)
+    for k, plane in enumerate(cv2.split(image)):
+        out[k].copy_(torch.from_numpy(plane))
+    return out.div_(255.0)
 
 
 class AnymatchPairs(Dataset):
