@@ -130,9 +130,14 @@ def main() -> None:
 
 
 def derive_parts(out: Path, records, repeats: int) -> dict[str, list[float]]:
-    """The parts of ``derive_pair``: member decoding, each launch of the view renderer (timed
-    one by one on the CPU, where a launch returns when done), and the ground truth as written."""
+    """The parts of ``derive_pair`` deriving every array, step by step as it does them: member
+    decoding, each launch of the view renderer (timed one by one on the CPU, where a launch
+    returns when done; the depth perturbation is fused into the mesh launch), the ground truth
+    as written, and image1's composition. The loader without ``corr`` skips the view-0 pass
+    (``visibility``, ``overlaps``) and masks only valid1 and depth1."""
+    import cv2
     import numpy as np
+    import warp as wp
 
     from anymatch_warp.data import codec
     from anymatch_warp.kernels import geometry, raster
@@ -153,7 +158,7 @@ def derive_parts(out: Path, records, repeats: int) -> dict[str, list[float]]:
             m = codec.members_of_row(out, rec.row)
             meta = timed("meta", m.decode, "meta.json", codec._meta)
             image0 = timed("image0 png", m.decode, "image0.png", codec.png_array)
-            fill = timed("fill png", m.decode, "image1_fill.png", codec.png_array)
+            fill = timed("fill png", m.decode, "image1_fill.png", codec._png_decoded)
             depth_rel = timed("depth_rel amz", m.decode, "depth_rel.amz", codec.float_map)
             d = meta["derive"]
             K = np.asarray(meta["K0"], np.float32)[None]
@@ -161,20 +166,21 @@ def derive_parts(out: Path, records, repeats: int) -> dict[str, list[float]]:
             a, b = np.float32([d["alpha"]]), np.float32([d["beta"]])
             h, w = depth_rel.shape
             r._buffers(1, h, w, (h, w))
-            rel = depth_rel[None]
-            timed("grid", geometry.grid_from_relative_depth, rel, a, b, K, T, K, eps=d["eps"], rtol=d["edge_rtol"],
-                  device="cpu", out=(r._vertices, r._cells))
-            depth0 = timed("perturb", geometry.perturb_depth, rel, a, b, eps=d["eps"], device="cpu")
+            depth0 = wp.empty((1, h, w), dtype=wp.float32, device="cpu")
+            timed("grid", geometry.grid_from_relative_depth, depth_rel[None], a, b, K, T, K, eps=d["eps"],
+                  rtol=d["edge_rtol"], device="cpu", out=(r._vertices, r._cells), out_depth=depth0)
             timed("raster", raster.rasterize_grid, r._vertices, r._cells, size1=(h, w), near=d["near"],
                   workspace=r._workspace, device="cpu", out=r._keys)
             px = timed("resolve", raster.resolve_pixels, r._keys, r._vertices, image0.astype(np.float32)[None],
-                       device="cpu")
+                       attributes_dtype=wp.uint8, device="cpu")
             corr0, vis0 = timed("visibility", raster.resolve_source_visibility, r._keys, r._vertices, r._cells,
                                 near=d["near"], rtol=d["visibility_rtol"], device="cpu")
-            host = timed("to host", lambda: (px.valid.numpy().view(bool)[0], px.depth.numpy()[0], px.corr.numpy()[0],
-                                             corr0.numpy()[0], vis0.numpy().view(bool)[0], depth0.numpy()))
-            valid, depth, corr, corr0, vis0 = (a[None] for a in host[:5])
-            timed("masked gt", masked_ground_truth, valid, (fill[..., 3] > 0)[None], depth, corr, corr0, vis0)
+            timed("overlaps", raster.view_overlaps, px.valid, vis0, depth0, device="cpu")
+            valid, depth, corr, corr0, vis0 = (px.valid.numpy().view(bool), px.depth.numpy(), px.corr.numpy(),
+                                               corr0.numpy(), vis0.numpy().view(bool))
+            alpha = cv2.extractChannel(fill, 3)
+            timed("masked gt", masked_ground_truth, valid, (alpha > 0)[None], depth, corr, corr0, vis0)
+            timed("image1", lambda: cv2.copyTo(cv2.cvtColor(fill, cv2.COLOR_BGRA2RGB), alpha, px.attributes.numpy()[0]))
     return parts
 
 
