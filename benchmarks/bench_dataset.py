@@ -133,8 +133,8 @@ def derive_parts(out: Path, records, repeats: int) -> dict[str, list[float]]:
     """The parts of ``derive_pair`` deriving every array, step by step as it does them: member
     decoding, each launch of the view renderer (timed one by one on the CPU, where a launch
     returns when done; the depth perturbation is fused into the mesh launch), the ground truth
-    as written, and image1's composition. The loader without ``corr`` skips the view-0 pass
-    (``visibility``, ``overlaps``) and masks only valid1 and depth1."""
+    as written, and image1's composition (no overlaps: no pair array needs them). The loader
+    without ``corr`` skips the view-0 pass (``visibility``) and masks only valid1 and depth1."""
     import cv2
     import numpy as np
     import warp as wp
@@ -175,7 +175,6 @@ def derive_parts(out: Path, records, repeats: int) -> dict[str, list[float]]:
                        attributes_dtype=wp.uint8, device="cpu")
             corr0, vis0 = timed("visibility", raster.resolve_source_visibility, r._keys, r._vertices, r._cells,
                                 near=d["near"], rtol=d["visibility_rtol"], device="cpu")
-            timed("overlaps", raster.view_overlaps, px.valid, vis0, depth0, device="cpu")
             valid, depth, corr, corr0, vis0 = (px.valid.numpy().view(bool), px.depth.numpy(), px.corr.numpy(),
                                                corr0.numpy(), vis0.numpy().view(bool))
             alpha = cv2.extractChannel(fill, 3)

@@ -632,8 +632,9 @@ def derive_pair(m: PairMembers, names: Iterable[str] = DERIVED_NAMES, *, meta: M
 
 def _rendered_view(m: PairMembers, meta: Mapping[str, Any], settings: Mapping[str, Any],
                    image0: np.ndarray, *, view0_maps: bool = True) -> tuple[Any, np.ndarray]:
-    """(the ViewSynthesis of view 0, depth0 (S, S) float32) re-rendered on the CPU; without
-    ``view0_maps``, its corr0to1, visible0 and overlaps are None (the renderer skips that pass)."""
+    """(the ViewSynthesis of view 0, depth0 (S, S) float32) re-rendered on the CPU, without its
+    overlaps (no pair array needs them); without ``view0_maps``, without corr0to1 and visible0
+    either (the renderer skips that pass)."""
     from anymatch_warp.stages.views import renderer_for
 
     K0, K1, T = meta_matrices(meta, m.place(META_MEMBER))
@@ -646,11 +647,13 @@ def _rendered_view(m: PairMembers, meta: Mapping[str, Any], settings: Mapping[st
             alpha = np.array([settings["alpha"]], np.float32)
             beta = np.array([settings["beta"]], np.float32)
             depth0, views = renderer.sample(image0, depth_rel, alpha, beta, K0[None], T[None],
-                                            eps=float(settings["eps"]), view0_maps=view0_maps, **options)
+                                            eps=float(settings["eps"]), view0_maps=view0_maps, overlaps=False,
+                                            **options)
             depth0 = depth0[0]
         else:
             depth0 = m.decode("depth0.amz", lambda b, w: float_map(b, w, size))
-            views = renderer.synthesize(image0, depth0[None], K0, K1, T, view0_maps=view0_maps, **options)
+            views = renderer.synthesize(image0, depth0[None], K0, K1, T, view0_maps=view0_maps, overlaps=False,
+                                        **options)
     except (KeyError, TypeError, ValueError) as exc:
         raise m.error(META_MEMBER, f"unusable 'derive' settings ({type(exc).__name__}: {exc})") from None
     return views.view(0), depth0

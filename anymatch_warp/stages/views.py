@@ -93,7 +93,7 @@ class ViewSynthesis:
     overlap1: (B,) float64, valid1 pixels over all view-1 pixels.
 
     A renderer call with ``view0_maps=False`` skips the view-0 pass: corr0to1, visible0 and the
-    overlaps are then None.
+    overlaps are then None; with ``overlaps=False``, the overlaps alone.
     """
 
     image1: Any
@@ -257,12 +257,13 @@ class ViewRenderer:
     def synthesize(self, image: Any, depth0: Any, K0: Any, K1: Any, T_0to1: Any, *,
                    size1: tuple[int, int] | None = None, edge_rtol: float = 0.04, near: float = 1e-3,
                    visibility_rtol: float = 1e-2, out: ViewSynthesis | None = None,
-                   view0_maps: bool = True) -> ViewSynthesis:
+                   view0_maps: bool = True, overlaps: bool = True) -> ViewSynthesis:
         """Render B novel views of one source view's mesh (:func:`synthesize_views` documents the
         arguments and the result). ``out``: a ViewSynthesis of this call's shapes and kinds (say
         an earlier result) to write into and return, instead of fresh arrays. ``view0_maps``:
         False skips the view-0 pass (corr0to1, visible0 and the overlaps are then None; the
-        other fields are the same bits), for a caller that needs view 1's maps alone."""
+        other fields are the same bits), for a caller that needs view 1's maps alone;
+        ``overlaps``: False leaves the overlaps uncounted (None)."""
         as_torch = is_torch(image) or is_torch(depth0)
         if not is_torch(depth0):
             depth0 = _check_depth(depth0, "depth0")
@@ -279,7 +280,7 @@ class ViewRenderer:
         image, is_uint8 = _check_image(image, n_views, height, width)
         k0_w, pose_w, k1_w, _, _ = self._upload(n_views, k0, pose, k1, None, None)
         attributes, depth_in = self._device_inputs(image, depth0, as_torch)
-        outputs = _Outputs(self.device, as_torch, out, view0_maps=view0_maps)
+        outputs = _Outputs(self.device, as_torch, out, view0_maps=view0_maps, overlaps=overlaps)
         self._buffers(n_views, height, width, size1)
         geometry.grid_from_depth(depth_in, k0_w, pose_w, k1_w, rtol=edge_rtol, device=self.device,
                                  out=(self._vertices, self._cells))
@@ -290,7 +291,7 @@ class ViewRenderer:
     def sample(self, image: Any, depth_rel: Any, alpha: Any, beta: Any, K: Any, T_0to1: Any, *,
                eps: float = 1e-6, edge_rtol: float = 0.04, near: float = 1e-3,
                visibility_rtol: float = 1e-2, out: ViewSynthesis | None = None,
-               out_depth0: Any = None, view0_maps: bool = True) -> tuple[Any, ViewSynthesis]:
+               out_depth0: Any = None, view0_maps: bool = True, overlaps: bool = True) -> tuple[Any, ViewSynthesis]:
         """The paper's view transformation with the depth perturbation (eq. 1) fused into the mesh
         launch: B views of one relative depth map, each with its own α, β, K (= K0 = K1) and pose.
 
@@ -301,7 +302,7 @@ class ViewRenderer:
                 pixels; T_0to1: (B, 4, 4) poses.
             out, out_depth0: optional arrays to write the views and the perturbed depth into
                 (the kinds and shapes this call returns: say an earlier call's results).
-            view0_maps: False skips the view-0 pass (as in ``synthesize``).
+            view0_maps, overlaps: False skips the view-0 pass, or the overlaps alone (as in ``synthesize``).
 
         Returns:
             (depth0, views): (B, H, W) float32 perturbed z-depth of view 0 (numpy, or torch for
@@ -310,13 +311,14 @@ class ViewRenderer:
         """
         depth0, views, check = self._sample(image, depth_rel, alpha, beta, K, T_0to1, eps=eps, edge_rtol=edge_rtol,
                                             near=near, visibility_rtol=visibility_rtol, out=out, out_depth0=out_depth0,
-                                            view0_maps=view0_maps)
+                                            view0_maps=view0_maps, overlaps=overlaps)
         check()
         return depth0, views
 
     def _sample(self, image: Any, depth_rel: Any, alpha: Any, beta: Any, K: Any, T_0to1: Any, *, eps: float,
                 edge_rtol: float, near: float, visibility_rtol: float, out: ViewSynthesis | None = None,
-                out_depth0: Any = None, drawn: bool = False, view0_maps: bool = True) -> tuple[Any, ViewSynthesis, Any]:
+                out_depth0: Any = None, drawn: bool = False, view0_maps: bool = True,
+                overlaps: bool = True) -> tuple[Any, ViewSynthesis, Any]:
         """``sample`` but for the depth check, returned as a callable to call once the caller's host
         work is done (it waits for the device and raises for bad depth); ``drawn``: K (B, 3, 3)
         and T_0to1 (B, 4, 4) are float64 arrays that ``_draw_view_arrays`` made (valid by
@@ -345,7 +347,7 @@ class ViewRenderer:
         image, is_uint8 = _check_image(image, n_views, height, width)
         k_w, pose_w, _, alpha_w, beta_w = self._upload(n_views, k, pose, None, a, b)
         attributes, rel_in = self._device_inputs(image, d_rel, as_torch)
-        outputs = _Outputs(self.device, as_torch, out, out_depth0, view0_maps=view0_maps)
+        outputs = _Outputs(self.device, as_torch, out, out_depth0, view0_maps=view0_maps, overlaps=overlaps)
         depth0 = outputs.make_depth0((n_views, height, width))
         self._buffers(n_views, height, width, (height, width))
         geometry.grid_from_relative_depth(rel_in, alpha_w, beta_w, k_w, pose_w, k_w, eps=eps, rtol=edge_rtol,
@@ -387,6 +389,7 @@ class ViewRenderer:
         if outputs.view0_maps:
             raster.resolve_source_visibility(self._keys, self._vertices, self._cells, near=near, rtol=visibility_rtol,
                                              device=d, out=outputs.source)
+        if outputs.overlaps_counted:
             raster.view_overlaps(outputs.pixels.valid, outputs.source[1], depth_in, counts=self._counts, device=d,
                                  out=outputs.overlaps)
         return outputs.result()
@@ -398,17 +401,20 @@ class _Outputs:
     become (numpy: host copies, or ``out``'s arrays filled). Made in two steps, the perturbed
     depth before the mesh launch and the views' arrays while the device rasterises. Without
     ``view0_maps``, the view-0 pass's arrays (corr0to1, visible0, the overlaps) are not made and
-    the result has None for them (``out``'s are left as they are)."""
+    the result has None for them (``out``'s are left as they are); without ``overlaps``, the
+    overlaps alone."""
 
     _FIELDS = ("image1", "valid1", "depth1", "corr1to0", "corr0to1", "visible0", "overlap0", "overlap1")
-    _VIEW0_FIELDS = ("corr0to1", "visible0", "overlap0", "overlap1")
+    _VIEW0_FIELDS = ("corr0to1", "visible0")
+    _OVERLAP_FIELDS = ("overlap0", "overlap1")
 
     def __init__(self, device: Any, as_torch: bool, out: ViewSynthesis | None = None, out_depth0: Any = None, *,
-                 view0_maps: bool = True):
+                 view0_maps: bool = True, overlaps: bool = True):
         if out is not None and not isinstance(out, ViewSynthesis):
             raise ShapeError("out", "a ViewSynthesis", type(out).__name__)
         self.device, self.as_torch, self.out, self.out_depth0 = device, as_torch, out, out_depth0
         self.view0_maps = bool(view0_maps)
+        self.overlaps_counted = self.view0_maps and bool(overlaps)  # visible0 counts into overlap0
         self.tensors: dict[str, Any] = {}
         self.arrays: dict[str, wp.array] = {}
         self.depth0_array: wp.array | None = None
@@ -455,7 +461,9 @@ class _Outputs:
             "overlap1": ((n_views,), np.float64, wp.float64),
         }
         a = {name: self._make(name, *spec, None if self.out is None else getattr(self.out, name))
-             for name, spec in specs.items() if self.view0_maps or name not in self._VIEW0_FIELDS}
+             for name, spec in specs.items()
+             if (self.view0_maps or name not in self._VIEW0_FIELDS)
+             and (self.overlaps_counted or name not in self._OVERLAP_FIELDS)}
         self.pixels = raster.ResolvedPixels(valid=a["valid1"], depth=a["depth1"], corr=a["corr1to0"],
                                             attributes=a["image1"])
         self.source = (a.get("corr0to1"), a.get("visible0"))

@@ -286,7 +286,8 @@ def test_renderer_fuses_the_perturbation_bit_for_bit(device, rng):
 def test_renderer_without_the_view0_pass_gives_view1_alike(device, rng):
     """``view0_maps=False`` (a reader that needs view 1's maps alone): the same bits of image1,
     valid1, depth1, corr1to0 (and the perturbed depth) as the full call, None for the view-0
-    pass's corr0to1, visible0 and overlaps; ``out``'s view-0 arrays are left as they are."""
+    pass's corr0to1, visible0 and overlaps; ``out``'s view-0 arrays are left as they are.
+    ``overlaps=False``: every map, no overlaps."""
     from anymatch_warp.stages.views import ViewRenderer
 
     h, w, n = 29, 33, 3
@@ -307,6 +308,10 @@ def test_renderer_without_the_view0_pass_gives_view1_alike(device, rng):
         assert views.corr0to1 is views.visible0 is views.overlap0 is views.overlap1 is None
     one = part.view(1)
     assert np.array_equal(one.depth1, full.depth1[1]) and one.visible0 is None and one.overlap0 is None
+    _, counted = renderer.sample(image, depth_rel, alpha, beta, K, T, overlaps=False)
+    for name in ("image1", "valid1", "depth1", "corr1to0", "corr0to1", "visible0"):
+        assert np.array_equal(getattr(full, name), getattr(counted, name), equal_nan=True), name
+    assert counted.overlap0 is counted.overlap1 is None
     kept = full.visible0.copy()
     full.visible0[...] = ~kept
     got = renderer.synthesize(image, depth0, K, K, T, out=full, view0_maps=False)
