@@ -35,7 +35,13 @@ def device(request, monkeypatch):
     GPU). A test may also ask for "cpu-warps" (indirect parametrisation): the CPU with Warp's
     cooperative blocks (``wp.config.enable_cpu_blocks``, Warp 1.20 or later), where the drawing
     kernel's warps are 32 lanes as on CUDA, so its CUDA schedule (the gathering, the pool's
-    shuffles) is tested wherever the suite runs."""
+    shuffles) is tested wherever the suite runs; or "cpu-lanes": the plain CPU drawing with the
+    lane-group kernel (one-lane groups) instead of its default, the row kernel."""
+    if request.param == "cpu-lanes":
+        from anymatch_warp.kernels.raster import launch
+
+        monkeypatch.setattr(launch, "CPU_ROWS", False)
+        return "cpu"
     if request.param != "cpu-warps":
         return request.param
     if not hasattr(wp.config, "enable_cpu_blocks"):

@@ -220,8 +220,8 @@ class ViewRenderer:
 
     def __init__(self, device: Any = "auto", *, raster_options: dict | None = None):
         """``raster_options``: ``rasterize_grid``'s schedule options (``direct_pixels``,
-        ``large_pixels``, ``rounds``, ``max_registers``) instead of its defaults; they change the
-        speed only, never the result."""
+        ``large_pixels``, ``rounds``, ``max_registers``, ``cpu_rows``) instead of its defaults; they
+        change the speed only, never the result."""
         self.device = resolve_device(device)
         self.raster_options = dict(raster_options or {})
         self._shape: tuple | None = None

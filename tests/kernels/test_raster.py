@@ -1,6 +1,7 @@
 """The raster kernels (kernels/raster/): drawing, resolving and source visibility against the
-float64 brute-force reference, on the CPU, the CPU with 32-lane warps ("cpu-warps") and CUDA; the
-lane functions, pooling, gathering, the large-triangle queue and its overflow."""
+float64 brute-force reference, on the CPU (its row kernel, and "cpu-lanes": its lane-group kernel),
+the CPU with 32-lane warps ("cpu-warps") and CUDA; the lane functions, pooling, gathering, the
+large-triangle queue and its overflow."""
 
 from concurrent.futures import ThreadPoolExecutor
 
@@ -14,8 +15,9 @@ from tests.helpers import CUDA
 from tests.kernels import mesh_reference as ref
 from tests.kernels.scenes import random_intrinsics, random_poses, smooth_depth
 
-# The drawing kernel's tests also run on the CPU with 32-lane warps (conftest's "cpu-warps").
-on_warp_lane_devices = pytest.mark.parametrize("device", ["cpu", "cpu-warps", CUDA], indirect=True)
+# The drawing kernel's tests also run on the CPU with 32-lane warps (conftest's "cpu-warps") and
+# with the lane-group kernel in one-lane groups instead of the plain CPU's row kernel ("cpu-lanes").
+on_warp_lane_devices = pytest.mark.parametrize("device", ["cpu", "cpu-lanes", "cpu-warps", CUDA], indirect=True)
 
 
 def _random_scene(rng, b=2, h=9, w=11, h1=12, w1=10):
@@ -288,7 +290,7 @@ def test_warp_functions_match_numpy(device, rng, request):
     of another lane's int and float (source lanes taken mod the warp, as CUDA's shuffles do), and
     the lane whose items hold a given item of the warp's list."""
     n_warps, width = 6, raster.lane_count_on(device)
-    assert width == (1 if request.node.callspec.params["device"] == "cpu" else 32)
+    assert width == (1 if request.node.callspec.params["device"] in ("cpu", "cpu-lanes") else 32)
     n = 32 * n_warps
     values = rng.integers(0, 5, n).astype(np.int32)
     sources = rng.integers(0, 64, n).astype(np.int32)
@@ -395,6 +397,34 @@ def test_gathering_rounds_do_not_change_the_result(device, rng, rounds):
     np.testing.assert_array_equal(runs[1][1], ref_hits)
     with pytest.raises(InvalidValueError, match="rounds"):
         raster.rasterize_grid(vertices, cells, size1=size1, rounds=0, device=device)
+
+
+@pytest.mark.parametrize("large_pixels, capacity", [(256, 1 << 12), (8, 1 << 12), (8, 2)])
+def test_cpu_row_kernel_gives_the_lane_groups_keys_and_hits(rng, large_pixels, capacity, monkeypatch):
+    """The plain CPU's row kernel and its lane-group kernel: the same keys, hit counts and queued
+    triangles, on 3 views of triangles of 1 to ~100 box pixels, some queued and, with a queue of
+    2, most of those drawn by the overflow launch."""
+    vertices, cells, size1 = _scene_of_uneven_triangles(rng, "cpu")
+    assert raster.lane_count_on("cpu") == 1 and raster.default_drawing_kernel("cpu") is raster.rasterize_rows_kernel
+    launched = []
+    real_launch = wp.launch
+    monkeypatch.setattr(wp, "launch",
+                        lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
+    runs = []
+    for rows in (False, True):
+        ws = raster.make_raster_workspace(vertices.shape, large_capacity=capacity, device="cpu")
+        hits = wp.zeros((3, *size1), dtype=wp.int32, device="cpu")
+        keys = raster.rasterize_grid(vertices, cells, size1=size1, large_pixels=large_pixels, workspace=ws,
+                                     cpu_rows=rows, device="cpu", out_hits=hits)
+        plain = raster.rasterize_grid(vertices, cells, size1=size1, large_pixels=large_pixels, workspace=ws,
+                                      cpu_rows=rows, device="cpu")
+        runs.append((keys.numpy(), hits.numpy(), plain.numpy(), int(ws.large_count.numpy()[0])))
+    assert launched[::3] == [raster.rasterize_triangles_counting_kernel, raster.rasterize_triangles_kernel,
+                             raster.rasterize_rows_counting_kernel, raster.rasterize_rows_kernel]
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+    assert np.array_equal(runs[1][0], runs[1][2]) and (runs[1][0] != raster.EMPTY_KEY).mean() > 0.3
+    assert runs[1][3] > (0 if large_pixels < 256 else -1) and (runs[1][3] > capacity) == (capacity == 2)
 
 
 def test_load_kernels_loads_the_drawing_kernel_the_defaults_launch(device, rng, monkeypatch):

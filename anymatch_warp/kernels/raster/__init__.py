@@ -13,7 +13,8 @@ free. One stage per module, each module one Warp compilation unit:
 - ``keys.py``: the key image of view 1 (``KeyImage``, ``CountingKeyImage``) and ``offer_depth``.
 - ``lanes.py``: the lane-group intrinsics (shuffles, inclusive sum) of the drawing kernel.
 - ``small.py``: the drawing kernel: lane groups frame every triangle, draw the small ones box
-  pixel by box pixel in int32 and queue the large ones.
+  pixel by box pixel in int32 and queue the large ones; and the plain CPU's row kernel, one thread
+  per row of cells drawing and queueing them alike.
 - ``large.py``: the large-triangle path (many threads per queued triangle, rows' spans) and the
   overflow kernel.
 - ``resolve.py``: the resolve passes (view-1 pixels, view-0 visibility).
@@ -63,6 +64,7 @@ from anymatch_warp.kernels.raster.large import (
     rasterize_overflow_kernel,
 )
 from anymatch_warp.kernels.raster.launch import (
+    CPU_ROWS,
     RasterWorkspace,
     ResolvedPixels,
     default_drawing_kernel,
@@ -77,6 +79,8 @@ from anymatch_warp.kernels.raster.resolve import resolve_pixels_kernel, resolve_
 from anymatch_warp.kernels.raster.small import (
     DrawSchedule,
     drawing_kernel,
+    rasterize_rows_counting_kernel,
+    rasterize_rows_kernel,
     rasterize_triangles_counting_kernel,
     rasterize_triangles_kernel,
 )
@@ -86,6 +90,7 @@ from anymatch_warp.kernels.raster.small import (
 KERNEL_MODULES = (small, large, resolve, overlap)
 
 __all__ = [
+    "CPU_ROWS",
     "DEFAULT_QUEUE_CAPACITY",
     "DIRECT_PIXELS",
     "EMPTY_KEY",
@@ -125,6 +130,8 @@ __all__ = [
     "rasterize_large_kernel",
     "rasterize_overflow_counting_kernel",
     "rasterize_overflow_kernel",
+    "rasterize_rows_counting_kernel",
+    "rasterize_rows_kernel",
     "rasterize_triangles_counting_kernel",
     "rasterize_triangles_kernel",
     "resolve_pixels",

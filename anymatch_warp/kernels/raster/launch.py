@@ -132,6 +132,16 @@ def _default_direct_pixels(device: Any, large_pixels: int) -> int:
     return int(large_pixels) if lane_count_on(device) == 1 else DIRECT_PIXELS
 
 
+# Whether the plain CPU draws with the row kernel by default (``rasterize_grid``'s ``cpu_rows``).
+CPU_ROWS = True
+
+
+def _draws_rows(device: Any, cpu_rows: bool | None) -> bool:
+    """Whether ``rasterize_grid`` launches the row kernel on ``device``: on the plain CPU (one-lane
+    groups) where ``cpu_rows`` (None: ``CPU_ROWS``) says so."""
+    return lane_count_on(device) == 1 and (CPU_ROWS if cpu_rows is None else bool(cpu_rows))
+
+
 def _register_cap(device: Any, max_registers: int | None) -> int | None:
     """The cap ``rasterize_grid`` compiles its drawing kernel with on ``device`` (None: none)."""
     if device.is_cpu or max_registers == 0 or (max_registers is None and not _CAN_CAP_REGISTERS):
@@ -142,8 +152,9 @@ def _register_cap(device: Any, max_registers: int | None) -> int | None:
 def default_drawing_kernel(device: Any = None) -> wp.Kernel:
     """The drawing kernel that ``rasterize_grid`` launches first with its defaults on ``device``. A
     register-capped kernel lives in a module of its own, which loading the drawing kernel's module
-    does not load: ``kernels.load_kernels`` loads it too."""
-    return drawing_kernel(max_registers=_register_cap(wp.get_device(device), None))
+    does not load: ``kernels.load_kernels`` loads it too. On the plain CPU, the row kernel."""
+    device = wp.get_device(device)
+    return drawing_kernel(max_registers=_register_cap(device, None), rows=_draws_rows(device, None))
 
 
 def make_raster_workspace(
@@ -175,6 +186,7 @@ def rasterize_grid(
     rounds: int = RASTER_ROUNDS,
     workspace: RasterWorkspace | None = None,
     max_registers: int | None = None,
+    cpu_rows: bool | None = None,
     device: Any = None,
     out: wp.array | None = None,
     out_hits: wp.array | None = None,
@@ -185,7 +197,8 @@ def rasterize_grid(
     triangles (their pixel boxes), gathers those whose box holds a pixel centre into its lanes,
     sets each up once, 32 at a time, and its 32 lanes test their triangles' box pixels together,
     one pixel per lane per round, after each lane has tested its first ``direct_pixels`` (on the
-    CPU a group is one thread, which draws its own), in int32. Triangles whose box exceeds
+    plain CPU a group is one thread, which draws its own, and by default the row kernel draws
+    instead: ``cpu_rows``), in int32. Triangles whose box exceeds
     ``large_pixels`` or whose corners span ``SMALL_EXTENT_PX`` or more (surfaces magnified near
     the camera can span the whole view) are queued instead for a launch with ``RASTER_LANES``
     threads each, which test only the rows' spans; if the queue overflows, a last launch draws
@@ -212,9 +225,14 @@ def rasterize_grid(
             choice; None: ``PASS_MAX_REGISTERS`` on CUDA where Warp can set a cap
             (``cuda_max_registers``, Warp 1.17 or later), else the compiler's choice. The CPU
             ignores it.
+        cpu_rows: on the plain CPU (one-lane groups), draw with the row kernel (``small.py``: one
+            thread per row of cells, walking it; the small triangles drawn, the large ones queued,
+            as the lane groups do; ``rounds`` and ``direct_pixels`` play no part) instead of the
+            lane-group kernel, about twice as fast there; None: ``CPU_ROWS`` (True). Ignored
+            where lane groups have 32 lanes.
 
-        The schedule (``direct_pixels``, ``large_pixels``, ``rounds``, ``max_registers``, the workspace's
-        queue capacity) changes the speed only, never the result.
+        The schedule (``direct_pixels``, ``large_pixels``, ``rounds``, ``max_registers``, ``cpu_rows``,
+        the workspace's queue capacity) changes the speed only, never the result.
 
     Returns:
         (B, H1, W1) uint64 keys: ``(float32 bits of z ≪ 32) | tri`` of the nearest covering
@@ -261,7 +279,8 @@ def rasterize_grid(
         raise ShapeError("workspace", f"a RasterWorkspace for cells {tuple(m.shape)}", tuple(ws.cells))
     ws.large_count.zero_()
     counting = hits is not None
-    kernel = drawing_kernel(counting, _register_cap(device, max_registers))
+    rows = _draws_rows(device, cpu_rows)
+    kernel = drawing_kernel(counting, _register_cap(device, max_registers), rows=rows)
     flat_launch_size("out", tuple(out.shape))  # the kernels index keys in int32
     flat_launch_size("vertices", tuple(s.shape))
     mesh = _mesh_inputs(s, m, inv_near)
@@ -271,10 +290,12 @@ def rasterize_grid(
     queue.count = ws.large_count
     n_triangles = flat_launch_size("cell_keep", (2, *m.shape))
     schedule = _schedule(n_triangles, int(rounds), int(direct_pixels), int(large_pixels))
-    # whole lane groups (the kernel's lane functions need every lane), of rounds × 32 triangles each
     lanes = lane_count_on(device)
-    threads = -(-n_triangles // (lanes * rounds)) * lanes
-    flat_launch_size("cell_keep", (threads * rounds + lanes,))  # the kernel's triangle indices, in int32
+    if rows:
+        threads = m.shape[0] * m.shape[1]  # one per row of cells
+    else:  # whole lane groups (the kernel's lane functions need every lane), of rounds × 32 triangles each
+        threads = -(-n_triangles // (lanes * rounds)) * lanes
+        flat_launch_size("cell_keep", (threads * rounds + lanes,))  # the kernel's triangle indices, in int32
     cpu_lanes = device.is_cpu and lanes > 1  # a CPU block of 32 fibers is one lane group
     with CPU_LANE_SLOTS if cpu_lanes else contextlib.nullcontext():
         wp.launch(

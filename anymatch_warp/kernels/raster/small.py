@@ -13,6 +13,11 @@ box. It draws in int32, for triangles whose corners span less than ``SMALL_EXTEN
 triangles are queued for the large-triangle path (``large.py``). (A schedule that counted every
 cell's box pixels, laid them out by a prefix sum and tested them in equal chunks per thread in a
 second launch was slower on an H200: docs/PERFORMANCE.md.)
+
+Where a lane group is one lane (the plain CPU), the gathering buys nothing, and the row kernel
+draws instead (``rasterize_grid``'s ``cpu_rows``): one thread per row of cells walks it, loading
+each vertex once for the two cells beside it, and sets up, draws or queues each triangle as a
+lane does (the same functions, so the same keys).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any
 
 import warp as wp
 
-from anymatch_warp.kernels.grid_index import GridIndex, unravel_grid_index
+from anymatch_warp.kernels.grid_index import GridIndex, flat_grid_index, unravel_grid_index
 from anymatch_warp.kernels.raster.constants import MODULE_OPTIONS, SUBPIXEL_BITS, SUBPIXEL_SCALE
 from anymatch_warp.kernels.raster.keys import CountingKeyImage, KeyImage, offer_depth
 from anymatch_warp.kernels.raster.lanes import (
@@ -41,6 +46,7 @@ from anymatch_warp.kernels.raster.triangle import (
     edge_ties,
     frame_mesh_triangle,
     is_pixel_pass_triangle,
+    setup_grid_triangle,
     setup_mesh_triangle,
 )
 
@@ -276,6 +282,51 @@ def draw_lane_group(mesh: GridMesh, schedule: DrawSchedule, queue: LargeQueue, i
                     pending = got
 
 
+@wp.func
+def draw_cell_triangle(mesh: GridMesh, schedule: DrawSchedule, queue: LargeQueue, image: Any, a: wp.vec4,
+                       b: wp.vec4, c: wp.vec4, view: int, i: int, j: int, k: int):
+    """Set up triangle k of the drawn cell (i, j) of ``view``, whose corners a, b, c are given,
+    and draw its box pixels, or queue it when it is too large for the pixel pass: what
+    ``draw_pending_triangle`` does with a triangle, for a one-lane group only (its lane draws
+    its own pixels)."""
+    height1 = image.grid.rows
+    width1 = image.grid.cols
+    t = setup_grid_triangle(mesh, a, b, c, height1, width1, view, i, j, k)
+    if t.valid != 0:
+        if is_pixel_pass_triangle(t, schedule.large_pixels):
+            n = int(box_pixels(t))
+            draw_lane_pixels(image, pixel_setup(t), n, n, view * height1 * width1)
+        else:
+            queue_large_triangle(queue, view, i, j, k)
+
+
+@wp.func
+def draw_cell_row(mesh: GridMesh, schedule: DrawSchedule, queue: LargeQueue, image: Any, row: int):
+    """The row kernel's work for thread ``row`` (view · (H−1) + i): the cells of row i, left to
+    right, both triangles of each drawn one. Walking the row, each vertex is loaded once for the
+    cell on its left and the one on its right, and nothing is unravelled per triangle: on the
+    plain CPU, where a lane group is one lane (``lane_count``), that is about half the
+    lane-group kernel's time, for the same keys (the same set-up, fill rule and depth key).
+    Corners as ``load_cell_triangle`` takes them: k = 0 (i, j), (i, j+1), (i+1, j); k = 1
+    (i, j+1), (i+1, j+1), (i+1, j)."""
+    cols = mesh.cells.cols
+    vij = unravel_grid_index(mesh.cells, row * cols)
+    view = vij[0]
+    i = vij[1]
+    width = cols + 1
+    top = flat_grid_index(view, i, 0, mesh.cells.rows + 1, width)  # vertex (i, 0); (i + 1, 0) is a row below
+    top_left = mesh.vertices[top]
+    bottom_left = mesh.vertices[top + width]
+    for j in range(cols):
+        top_right = mesh.vertices[top + j + 1]
+        bottom_right = mesh.vertices[top + width + j + 1]
+        if mesh.cell_keep[row * cols + j] != wp.uint8(0):
+            draw_cell_triangle(mesh, schedule, queue, image, top_left, top_right, bottom_left, view, i, j, 0)
+            draw_cell_triangle(mesh, schedule, queue, image, top_right, bottom_right, bottom_left, view, i, j, 1)
+        top_left = top_right
+        bottom_left = bottom_right
+
+
 # The drawing kernel, one per key image type (a CountingKeyImage also counts hits). It launches
 # whole lane groups (the lane functions need every lane), ⌈triangles / (32 · rounds)⌉ of them. The
 # mesh comes as GridMesh's four fields (mesh.py says why).
@@ -307,14 +358,49 @@ def rasterize_triangles_counting_kernel(
     draw_lane_group(grid_mesh(vertices, cell_keep, cells, inv_near), schedule, queue, image, wp.tid())
 
 
-def drawing_kernel(counting: bool = False, max_registers: int | None = None) -> wp.Kernel:
+# The row kernel of one-lane groups (the plain CPU), one per key image type: one thread per row of
+# cells, B·(H−1) of them, with the drawing kernel's parameters (``DrawSchedule``'s rounds and
+# direct_pixels play no part: a lane draws its own pixels).
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_rows_kernel(
+    vertices: wp.array(dtype=wp.vec4),
+    cell_keep: wp.array(dtype=wp.uint8),
+    cells: GridIndex,
+    inv_near: float,
+    schedule: DrawSchedule,
+    queue: LargeQueue,
+    image: KeyImage,
+):
+    draw_cell_row(grid_mesh(vertices, cell_keep, cells, inv_near), schedule, queue, image, wp.tid())
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_rows_counting_kernel(
+    vertices: wp.array(dtype=wp.vec4),
+    cell_keep: wp.array(dtype=wp.uint8),
+    cells: GridIndex,
+    inv_near: float,
+    schedule: DrawSchedule,
+    queue: LargeQueue,
+    image: CountingKeyImage,
+):
+    draw_cell_row(grid_mesh(vertices, cell_keep, cells, inv_near), schedule, queue, image, wp.tid())
+
+
+def drawing_kernel(counting: bool = False, max_registers: int | None = None, *, rows: bool = False) -> wp.Kernel:
     """``rasterize_triangles_kernel`` (``rasterize_triangles_counting_kernel`` where ``counting``),
-    or, with ``max_registers``, a copy of it compiled under that CUDA register cap
+    ``rasterize_rows_kernel`` (or its counting twin) where ``rows`` (for one-lane groups only; no
+    register cap applies), or, with ``max_registers``, a copy of the lane-group kernel compiled
+    under that CUDA register cap
     (``__maxnreg__``, a kernel option). The copy gets a module of its own (``module="unique"``,
     with this module's options), made once per process and compiled on its first load: a kernel
     added to this module would change it, so a loaded module would be compiled and loaded again
     (unsafe while other threads launch from it) and every later load would compile every cap
     asked for so far."""
+    if rows:
+        return rasterize_rows_counting_kernel if counting else rasterize_rows_kernel
     kernel = rasterize_triangles_counting_kernel if counting else rasterize_triangles_kernel
     return kernel if max_registers is None else _capped_copy(kernel, int(max_registers))
 
