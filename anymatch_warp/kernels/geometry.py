@@ -202,6 +202,61 @@ def grid_from_relative_depth_kernel(
 
 
 @wp.kernel
+def grid_from_relative_depth_rows_kernel(
+    depth_rel: wp.array(dtype=float),
+    grid: GridIndex,
+    shared: int,
+    alpha: wp.array(dtype=float),
+    beta: wp.array(dtype=float),
+    eps: float,
+    K0: wp.array(dtype=wp.mat33),
+    T_0to1: wp.array(dtype=wp.mat44),
+    K1: wp.array(dtype=wp.mat33),
+    rtol: float,
+    out_vertices: wp.array(dtype=wp.vec4),
+    out_cell_keep: wp.array(dtype=wp.uint8),
+    write_depth: int,
+    out_depth: wp.array(dtype=float),
+):
+    # grid_from_relative_depth_kernel for the CPU, one thread per row of vertices (view · H + y)
+    # walking it left to right: each perturbed depth is computed once, not once for its own vertex
+    # and again for up to three cells, and nothing is unravelled per vertex; the same functions,
+    # so the same bits.
+    row = wp.tid()
+    height = grid.rows
+    width = grid.cols
+    first = row * width
+    vyx = unravel_grid_index(grid, first)
+    view = vyx[0]
+    y = vyx[1]
+    src = first - view * shared * height * width  # a shared map is view 0's
+    a = alpha[view]
+    b = beta[view]
+    k0 = K0[view]
+    pose = T_0to1[view]
+    k1 = K1[view]
+    below = y < height - 1
+    d00 = perturb_depth_value(depth_rel[src], a, b, eps)
+    d10 = float(0.0)
+    if below:
+        d10 = perturb_depth_value(depth_rel[src + width], a, b, eps)
+    for x in range(width):
+        vertex = first + x
+        p0 = unproject_pixel(float(x), float(y), d00, k0)
+        out_vertices[vertex] = project_vertex(transform_point(pose, p0), k1, d00)
+        if write_depth != 0:
+            out_depth[vertex] = d00
+        if x < width - 1:
+            d01 = perturb_depth_value(depth_rel[src + x + 1], a, b, eps)
+            if below:
+                d11 = perturb_depth_value(depth_rel[src + width + x + 1], a, b, eps)
+                edge = is_depth_edge(d00, d01, d10, d11, rtol)
+                out_cell_keep[flat_grid_index(view, y, x, height - 1, width - 1)] = wp.uint8(0) if edge else wp.uint8(1)
+                d10 = d11
+            d00 = d01
+
+
+@wp.kernel
 def grid_from_depth_kernel(
     depth: wp.array(dtype=float),
     grid: GridIndex,
@@ -400,6 +455,7 @@ def grid_from_relative_depth(
     device: Any = None,
     out: tuple[wp.array, wp.array] | None = None,
     out_depth: wp.array | None = None,
+    cpu_rows: bool = True,
 ) -> tuple[wp.array, wp.array]:
     """``perturb_depth`` → ``project_grid_vertices`` → ``cull_depth_edges`` in one launch, with the
     same results bit for bit: B views' meshes from one relative depth map.
@@ -412,6 +468,9 @@ def grid_from_relative_depth(
         out: optional (vertices, cell_keep) to write into.
         out_depth: optional (B, H, W) float32 array that receives the perturbed depth z0 as well
             (``perturb_depth``'s result, bit for bit, in the same launch).
+        cpu_rows: on the CPU, launch one thread per row of vertices, which perturbs each depth
+            once (``grid_from_relative_depth_rows_kernel``: about two thirds of the per-vertex
+            kernel's time there); False: the per-vertex kernel, as on CUDA. The same bits.
 
     Returns:
         (vertices (B, H, W) wp.vec4 (u, v, 1/z1, z0) as ``project_grid_vertices`` gives them, the
@@ -446,9 +505,11 @@ def grid_from_relative_depth(
     alpha_w, beta_w, k0, t01, k1 = arrays
     if not d.is_contiguous:
         d = d.contiguous()
+    rows = device.is_cpu and cpu_rows
+    size = flat_launch_size("depth_rel", shape)
     wp.launch(
-        grid_from_relative_depth_kernel,
-        dim=flat_launch_size("depth_rel", shape),
+        grid_from_relative_depth_rows_kernel if rows else grid_from_relative_depth_kernel,
+        dim=size // shape[2] if rows else size,
         inputs=[d.flatten(), grid_index(shape[1], shape[2]), int(d.shape[0] == 1 and n_views > 1), alpha_w, beta_w,
                 float(eps), k0, t01, k1, float(rtol)],
         outputs=[vertices.flatten(), cells.flatten(), int(out_depth is not None), out_depth],

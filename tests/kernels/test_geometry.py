@@ -76,9 +76,11 @@ def test_cull_depth_edges_matches_reference(device, rng):
     assert out[:, :, 14].sum() == 0 and out[0, 4:6, 4:6].sum() == 0
 
 
+@pytest.mark.parametrize("cpu_rows", [True, False])
 @pytest.mark.parametrize("per_view_depth", [False, True])
-def test_grid_from_relative_depth_equals_the_three_launches(device, rng, per_view_depth):
-    """The fused launch gives perturb → project → cull's results bit for bit, holes included."""
+def test_grid_from_relative_depth_equals_the_three_launches(device, rng, per_view_depth, cpu_rows, monkeypatch):
+    """The fused launch gives perturb → project → cull's results bit for bit, holes included; on
+    the CPU by its row kernel (the default there) and by the per-vertex kernel CUDA launches."""
     b, h, w = 3, 13, 17
     depth_rel = smooth_depth(rng, b if per_view_depth else 1, h, w, 0.5, 0.6).astype(np.float32)
     depth_rel[:, 4:6, 5:8] = 0.0  # no value: culled cells, zero depth
@@ -92,7 +94,14 @@ def test_grid_from_relative_depth_equals_the_three_launches(device, rng, per_vie
     depth0 = geometry.perturb_depth(src, alpha, beta, device=device)
     want = (geometry.project_grid_vertices(depth0, K0, T, K1, device=device),
             geometry.cull_depth_edges(depth0, rtol=0.1, device=device))
-    got = geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1, rtol=0.1, device=device)
+    launched = []
+    real_launch = wp.launch
+    monkeypatch.setattr(wp, "launch",
+                        lambda kernel, *a, **k: (launched.append(kernel), real_launch(kernel, *a, **k))[1])
+    got = geometry.grid_from_relative_depth(src, alpha, beta, K0, T, K1, rtol=0.1, device=device, cpu_rows=cpu_rows)
+    rows = cpu_rows and wp.get_device(device).is_cpu
+    kernel = geometry.grid_from_relative_depth_rows_kernel if rows else geometry.grid_from_relative_depth_kernel
+    assert launched == [kernel]
     for g, e in zip(got, want):
         np.testing.assert_array_equal(g.numpy(), e.numpy())
     np.testing.assert_array_equal(got[0].numpy()[..., 3], depth0.numpy())
@@ -146,7 +155,8 @@ def test_flat_launches_reject_index_overflow():
         flat_launch_size("keys", (2048, 1024, 1024))
 
 
-def test_grid_from_relative_depth_writes_the_perturbed_depth(device, rng):
+@pytest.mark.parametrize("cpu_rows", [True, False])
+def test_grid_from_relative_depth_writes_the_perturbed_depth(device, rng, cpu_rows):
     h, w, n = 9, 13, 3
     depth_rel = rng.uniform(0.1, 1.0, (h, w)).astype(np.float32)
     depth_rel[0, :3] = 0
@@ -154,6 +164,7 @@ def test_grid_from_relative_depth_writes_the_perturbed_depth(device, rng):
     K = np.stack([np.array([[0.7 * w, 0, w / 2 - 0.5], [0, 0.7 * w, h / 2 - 0.5], [0, 0, 1]])] * n).astype(np.float32)
     T = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
     depth0 = wp.empty((n, h, w), dtype=wp.float32, device=device)
-    vertices, _ = geometry.grid_from_relative_depth(depth_rel, alpha, beta, K, T, K, device=device, out_depth=depth0)
+    vertices, _ = geometry.grid_from_relative_depth(depth_rel, alpha, beta, K, T, K, device=device, out_depth=depth0,
+                                                    cpu_rows=cpu_rows)
     expected = geometry.perturb_depth(depth_rel, alpha, beta, device=device).numpy()
     assert np.array_equal(depth0.numpy(), expected) and np.array_equal(vertices.numpy()[..., 3], expected)
