@@ -480,8 +480,10 @@ def merge(ctx: click.Context, out: Path, shard_dirs: tuple[Path, ...], mode: str
 @cli.command()
 @click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--overwrite", is_flag=True, default=False,
+              help="Delete a dataset of another config or layout in DEST first (otherwise convert refuses it).")
 @click.pass_context
-def convert(ctx: click.Context, src: Path, dest: Path, **layout: Any) -> None:
+def convert(ctx: click.Context, src: Path, dest: Path, overwrite: bool, **layout: Any) -> None:
     """Rewrite the dataset SRC (format 1 or 2, either layout) in format 2 into DEST, in the layout
     --output.layout names, losslessly (docs/DATASET.md): format-1 pairs are re-encoded, their
     derivable arrays checked against SRC's files bit for bit and kept as they are where they would
@@ -497,7 +499,7 @@ def convert(ctx: click.Context, src: Path, dest: Path, **layout: Any) -> None:
     console = Console()
     try:
         output = OutputConfig(**{lo.leaf.path.split(".", 1)[1]: layout[lo.option.name] for lo in _OUTPUT_OPTIONS})
-        res = convert_dataset(src, dest, output=output)
+        res = convert_dataset(src, dest, output=output, overwrite=overwrite)
     except AnymatchError as exc:
         console.line(f"error: {exc}")
         ctx.exit(EXIT_USAGE)

@@ -44,7 +44,7 @@ class ConvertResult:
 
 
 def convert_dataset(src: str | Path, dest: str | Path, *, output: OutputConfig | None = None,
-                    on_pair: Callable[[int, int], None] | None = None) -> ConvertResult:
+                    overwrite: bool = False, on_pair: Callable[[int, int], None] | None = None) -> ConvertResult:
     """Convert dataset folder ``src`` (format 1 or 2, either layout) into ``dest``: format 2, in
     ``output``'s layout (default: folders). Format-1 pairs are re-encoded, format-2 pairs copied
     member for member (module doc).
@@ -52,7 +52,8 @@ def convert_dataset(src: str | Path, dest: str | Path, *, output: OutputConfig |
     Raises:
         InputError: ``src`` is not a dataset, ``dest`` is ``src``, or a pair's file or member is
             missing or unreadable (named with the pair).
-        ConfigError: ``dest`` holds a dataset of another config (another layout, say).
+        ConfigError: ``dest`` holds a dataset of another config (another layout, say), unless
+            ``overwrite``, which deletes it first.
     """
     from anymatch_warp.stages.views import RENDER_SETTINGS
 
@@ -72,7 +73,7 @@ def convert_dataset(src: str | Path, dest: str | Path, *, output: OutputConfig |
         if "output" in config or output.layout != "folders":
             config["output"] = {"layout": output.layout, "shard_bytes": output.shard_bytes}
     writer = DatasetWriter(dest, output, format_version=2)
-    done = writer.open(record.get("config", {}))
+    done = writer.open(record.get("config", {}), overwrite=overwrite)
     writer.write_config(record)
     result = ConvertResult()
     names = (*IMAGE_NAMES, *MASK_NAMES, *DEPTH_NAMES, *CORR_NAMES, "events0", "meta")

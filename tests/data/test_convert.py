@@ -191,6 +191,10 @@ def test_bad_input_is_one_line_naming_the_file_and_the_pair(demo_dataset, demo_d
     assert r.exit_code == 2 and "changed: output.layout" in r.output, r.output
     with pytest.raises(ConfigError, match="changed: output.layout"):
         convert_dataset(demo_dataset, tmp_path / "f", output=SHARDS)
+    # --overwrite, which the refusal names, replaces DEST's dataset with the new layout
+    r = invoke("convert", demo_dataset, tmp_path / "f", "--output.layout", "shards", "--overwrite")
+    assert r.exit_code == 0 and "(shards): 4 pairs converted, 0 already there" in r.output, r.output
+    assert not (tmp_path / "f" / "pairs").exists() and list((tmp_path / "f" / "shards").glob("*.tar"))
     r = invoke("convert", demo_dataset, tmp_path / "z", "--output.layout", "shards", "--output.shard-bytes", "0")
     assert r.exit_code == 2 and "output.shard_bytes: expected an integer >= 1 (bytes), got 0" in r.output, r.output
     assert not (tmp_path / "z").exists()
