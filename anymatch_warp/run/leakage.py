@@ -211,15 +211,14 @@ def split_images(location: str | Path, *, max_pixels: int = 100_000_000) -> tupl
     loc = Path(location)
     out, failures = [], []
     if (loc / MANIFEST).is_file():
-        seen = set()
+        seen, shards = set(), is_shard_layout(loc)
         for row in sorted(read_manifest(loc), key=lambda r: r["pair_id"]):
             sample = row.get("sample_id", row["pair_id"])
             if sample in seen or "image0" not in row.get("files", {}):
                 continue
             seen.add(sample)
             # in the shard layout, files name members of a shard: read_pair finds them
-            path = (loc / SHARDS_DIR / f"{row['pair_id']}.image0.png" if is_shard_layout(loc)
-                    else loc / row["files"]["image0"])
+            path = loc / SHARDS_DIR / f"{row['pair_id']}.image0.png" if shards else loc / row["files"]["image0"]
             try:
                 out.append(HashedImage(sample, str(path), phash(read_pair(loc, row, ["image0"])["image0"])))
             except InputError as exc:

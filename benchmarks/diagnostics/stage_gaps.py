@@ -154,6 +154,17 @@ class BareLaunches:
 
 
 @contextlib.contextmanager
+def _warp_calls_replaced(launch, fill, zero):
+    """While active, ``wp.launch``, ``wp.array.fill_`` and ``wp.array.zero_`` are these functions."""
+    saved = wp.launch, wp.array.fill_, wp.array.zero_
+    wp.launch, wp.array.fill_, wp.array.zero_ = launch, fill, zero
+    try:
+        yield
+    finally:
+        wp.launch, wp.array.fill_, wp.array.zero_ = saved
+
+
+@contextlib.contextmanager
 def recording(ops: list):
     """While active, every ``wp.launch`` is recorded as a ``wp.Launch`` (then launched) and every
     ``fill_``/``zero_`` of a ``wp.array`` is kept as a call, in order, into ``ops``: a replay runs
@@ -173,11 +184,8 @@ def recording(ops: list):
         zero(self)
         ops.append(lambda: zero(self))
 
-    wp.launch, wp.array.fill_, wp.array.zero_ = recorded_launch, recorded_fill, recorded_zero
-    try:
+    with _warp_calls_replaced(recorded_launch, recorded_fill, recorded_zero):
         yield ops
-    finally:
-        wp.launch, wp.array.fill_, wp.array.zero_ = launch, fill, zero
 
 
 @contextlib.contextmanager
@@ -200,11 +208,8 @@ def counting(stats: dict):
         stats["fills"] += 1
         return zero(self)
 
-    wp.launch, wp.array.fill_, wp.array.zero_ = counted_launch, counted_fill, counted_zero
-    try:
+    with _warp_calls_replaced(counted_launch, counted_fill, counted_zero):
         yield stats
-    finally:
-        wp.launch, wp.array.fill_, wp.array.zero_ = launch, fill, zero
 
 
 @contextlib.contextmanager

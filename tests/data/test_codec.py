@@ -14,24 +14,12 @@ from anymatch_warp.data.format import SHARED_MEMBERS, read_manifest, read_pairs
 from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig
 from anymatch_warp.errors import InputError
 from anymatch_warp.stages import events as ev
-
-EVERY_ARRAY = [n for n in codec.ARRAY_NAMES if n not in ("events0", "meta")]
+from tests.data.same_pairs import EVERY_ARRAY, assert_same_pairs, same_array, same_stream
 
 
 @pytest.fixture
 def demo_v1(demo_dataset_v1):
     return demo_dataset_v1
-
-
-def _same(a, b) -> bool:
-    a, b = np.asarray(a), np.asarray(b)
-    return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
-
-
-def _same_stream(a, b) -> bool:
-    return (a.height, a.width) == (b.height, b.width) and all(
-        getattr(a, k).dtype == getattr(b, k).dtype and getattr(a, k).tobytes() == getattr(b, k).tobytes()
-        for k in ("x", "y", "t", "p"))
 
 
 def test_float_maps_round_trip_every_bit(rng):
@@ -53,7 +41,7 @@ def test_events_round_trip_a_real_stream_losslessly_and_smaller_than_npz(demo_v1
     assert len(stream) > 1000
     data = codec.events_bytes(stream, params)
     back, back_params = codec.events_stream(data, "events0.amz")
-    assert _same_stream(back, stream)
+    assert same_stream(back, stream)
     assert json.dumps(back_params, sort_keys=True, default=str) == json.dumps(params, sort_keys=True, default=str)
     npz = (demo_v1 / row["files"]["events0"]).stat().st_size
     assert len(data) < 0.85 * npz
@@ -61,10 +49,10 @@ def test_events_round_trip_a_real_stream_losslessly_and_smaller_than_npz(demo_v1
     cfg = ev.EventConfig(steps=4, threshold_sigma=0.02, shot_rate=10.0)
     sample = ev.make_events(rng.integers(0, 256, (24, 24, 3), dtype=np.uint8), rng, cfg, device="cpu")
     back, back_params = codec.events_stream(codec.events_bytes(sample.stream, sample.params), "e")
-    assert _same_stream(back, sample.stream)
+    assert same_stream(back, sample.stream)
     np.testing.assert_array_equal(back_params["c_pos"], sample.thresholds.c_pos)
     odd = type(sample.stream)(sample.stream.x - 1, sample.stream.y, sample.stream.t, sample.stream.p, 24, 24)
-    assert _same_stream(codec.events_stream(codec.events_bytes(odd, {}), "e")[0], odd)
+    assert same_stream(codec.events_stream(codec.events_bytes(odd, {}), "e")[0], odd)
 
 
 def test_format_2_derives_exactly_what_the_render_job_wrote(demo_dataset, demo_v1):
@@ -78,8 +66,8 @@ def test_format_2_derives_exactly_what_the_render_job_wrote(demo_dataset, demo_v
         a = codec.read_pair(demo_v1, rows1[pid], [*EVERY_ARRAY, "events0"])
         b = codec.read_pair(demo_dataset, row2, [*EVERY_ARRAY, "events0"])
         for name in EVERY_ARRAY:
-            assert _same(a[name], b[name]), (pid, name)
-        assert _same_stream(a["events0"][0], b["events0"][0])
+            assert same_array(a[name], b[name]), (pid, name)
+        assert same_stream(a["events0"][0], b["events0"][0])
         meta = codec.read_pair(demo_dataset, row2, ["meta"])["meta"]
         assert "stored" not in meta  # the writer's check found nothing to store as it is
         assert not any(n.endswith(".npy") for n in row2["files"].values())
@@ -109,7 +97,7 @@ def test_format_2_derives_a_subset_as_the_same_bits(demo_dataset, demo_v1, names
             if name == "meta":
                 assert part[name]["pair_id"] == row["pair_id"]
             else:
-                assert _same(part[name], whole[name]), (row["pair_id"], name)
+                assert same_array(part[name], whole[name]), (row["pair_id"], name)
     members = codec.members_of_row(demo_dataset, read_manifest(demo_dataset)[0])
     with pytest.raises(ValueError, match="image0"):
         codec.derive_pair(members, ["image0"])
@@ -140,24 +128,8 @@ def test_convert_is_lossless(demo_v1, tmp_path):
     dest = tmp_path / "v2"
     result = convert_dataset(demo_v1, dest)
     assert result.pairs == len(read_manifest(demo_v1)) and result.overrides == 0
-    rows1 = {r["pair_id"]: r for r in read_manifest(demo_v1)}
-    for row in read_manifest(dest):
-        assert row["format_version"] == 2
-        a = codec.read_pair(demo_v1, rows1[row["pair_id"]], [*EVERY_ARRAY, "events0"])
-        b = codec.read_pair(dest, row, [*EVERY_ARRAY, "events0"])
-        for name in EVERY_ARRAY:
-            assert _same(a[name], b[name]), (row["pair_id"], name)
-        assert _same_stream(a["events0"][0], b["events0"][0])
-    config = LoaderConfig(modalities=("rgb", "ir", "depth", "normal", "event"), corr=True)
-    ds1, ds2 = AnymatchPairs(demo_v1, config), AnymatchPairs(dest, config)
-    assert len(ds1) == len(ds2) >= 2
-    for i in range(len(ds1)):
-        s1, s2 = ds1[i], ds2[i]
-        assert s1.keys() == s2.keys()
-        for k, v in s1.items():
-            if k == "pair_names":
-                continue
-            assert _same(v, s2[k]) if hasattr(v, "shape") else v == s2[k] or (v != v and s2[k] != s2[k]), k
+    rows1 = read_manifest(demo_v1)
+    assert_same_pairs(demo_v1, dest, min_pairs=2)
     assert all(c.passed() for c in check_dataset(dest))
     again = convert_dataset(demo_v1, dest)  # a rerun converts what is missing: nothing
     assert (again.pairs, again.skipped) == (0, len(rows1))
@@ -178,7 +150,7 @@ def test_a_derived_array_that_would_differ_is_stored_as_it_is(demo_v1):
     encoded = codec.encode_pair({k: v for k, v in row.items() if k != "files"}, files)
     assert encoded.overrides == ("corr0to1",) and "corr0to1.amz" in encoded.members
     back = codec.pair_arrays(encoded.members, ["corr0to1", "corr1to0"], version=2)
-    assert _same(back["corr0to1"], files.arrays["corr0to1"]) and _same(back["corr1to0"], a["corr1to0"])
+    assert same_array(back["corr0to1"], files.arrays["corr0to1"]) and same_array(back["corr1to0"], a["corr1to0"])
 
 
 def test_a_missing_or_corrupt_member_names_the_file_and_the_pair(demo_dataset, tmp_path):
@@ -220,7 +192,7 @@ def test_export_reads_format_2_as_format_1(demo_dataset, demo_dataset_v1, tmp_pa
         for view in ("0", "1"):
             with h5py.File(folder / f"depth{view}.h5") as f:
                 scaled = (a[f"depth{view}"].astype(np.float64) * DEPTH_SCALE).astype(np.float32)
-                assert _same(f["depth"][()], scaled)
+                assert same_array(f["depth"][()], scaled)
         from anymatch_warp.data.writer import read_png
 
-        assert _same(read_png(folder / "image1.png"), a["image1"])
+        assert same_array(read_png(folder / "image1.png"), a["image1"])

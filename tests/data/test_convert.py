@@ -6,54 +6,19 @@ Format 1 → format 2 folders, and a derived array that would differ, are tested
 
 import shutil
 
-import numpy as np
 import pytest
 
-from anymatch_warp.data import codec
 from anymatch_warp.data import shards as shards_module
 from anymatch_warp.data.convert import convert_dataset
 from anymatch_warp.data.format import read_manifest
-from anymatch_warp.data.loader import AnymatchPairs, LoaderConfig
 from anymatch_warp.data.shards import ShardStore, is_shard_layout
 from anymatch_warp.data.writer import DatasetWriter, OutputConfig
 from anymatch_warp.errors import ConfigError, InputError
+from tests.data.same_pairs import assert_same_pairs
 from tests.helpers import file_contents, invoke, layout_files
 
-EVERY_ARRAY = [n for n in codec.ARRAY_NAMES if n not in ("events0", "meta")]
 SHARDS = OutputConfig(layout="shards")
 SMALL_SHARDS = OutputConfig(layout="shards", shard_bytes=100_000)  # 1 to 2 pairs of 64² a shard
-
-
-def _same(a, b) -> bool:
-    a, b = np.asarray(a), np.asarray(b)
-    return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
-
-
-def assert_same_pairs(src, dest) -> None:
-    """Every pair of ``src`` reads from ``dest`` with the same arrays (every array, the event
-    stream, meta.json but for its files) and the same loader samples, bit for bit."""
-    rows = {r["pair_id"]: r for r in read_manifest(src)}
-    got = read_manifest(dest)
-    assert sorted(r["pair_id"] for r in got) == sorted(rows)
-    for row in got:
-        assert row["format_version"] == 2
-        a = codec.read_pair(src, rows[row["pair_id"]], [*EVERY_ARRAY, "events0", "meta"])
-        b = codec.read_pair(dest, row, [*EVERY_ARRAY, "events0", "meta"])
-        for name in EVERY_ARRAY:
-            assert _same(a[name], b[name]), (row["pair_id"], name)
-        for key in ("x", "y", "t", "p"):
-            assert _same(getattr(a["events0"][0], key), getattr(b["events0"][0], key)), (row["pair_id"], key)
-        strip = lambda meta: {k: v for k, v in meta.items() if k not in ("files", "format_version")}  # noqa: E731
-        assert strip(a["meta"]).items() <= strip(b["meta"]).items()  # format 2 adds its derivation settings
-    config = LoaderConfig(modalities=("rgb", "ir", "depth", "normal", "event"), corr=True)
-    ds1, ds2 = AnymatchPairs(src, config), AnymatchPairs(dest, config)
-    assert len(ds1) == len(ds2) >= 4
-    for i in range(len(ds1)):
-        s1, s2 = ds1[i], ds2[i]
-        assert s1.keys() == s2.keys()
-        for k, v in s1.items():
-            if k != "pair_names":  # paths in one layout, member names in the other
-                assert _same(v, s2[k]) if hasattr(v, "shape") else v == s2[k] or (v != v and s2[k] != s2[k]), k
 
 
 @pytest.mark.parametrize("source, output", [("demo_dataset_v1", SHARDS), ("demo_dataset", SHARDS),
@@ -70,7 +35,7 @@ def test_every_direction_is_lossless(source, output, request, tmp_path):
     assert (dest / "pairs").is_dir() != (output.layout == "shards")
     if output.layout == "shards":
         assert not (dest / ".staging").exists() and len(list((dest / "shards").glob("*.tar"))) >= 1
-    assert_same_pairs(src, dest)
+    assert_same_pairs(src, dest, min_pairs=4)
     again = convert_dataset(src, dest, output=output)  # a rerun converts what is missing: nothing
     assert (again.pairs, again.skipped) == (0, n)
 

@@ -111,17 +111,23 @@ def test_lama_the_same_bytes_whatever_the_batch_size_and_workers(lama_reference,
     same_dataset(reference, tmp_path / "out")
 
 
+def _forget_second_view_of_an_image(out) -> None:
+    """Drop the manifest row of view 1 of an image with two written views, as a run killed
+    between the two would have left it."""
+    lines = (out / "manifest.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    both = next(r["sample_id"] for r in rows if sum(x["sample_id"] == r["sample_id"] for x in rows) == 2)
+    drop = next(k for k, r in enumerate(rows) if r["sample_id"] == both and r["view_index"] == 1)
+    (out / "manifest.jsonl").write_text("".join(line + "\n" for k, line in enumerate(lines) if k != drop))
+
+
 def test_lama_the_same_bytes_when_a_resumed_run_redoes_one_view_of_an_image(lama_reference, tmp_path):
     """A run killed after one view of an image was written: the rerun fills the other view with
     the finished one beside it, as the first run did."""
     reference, options = lama_reference
     out = tmp_path / "out"
     shutil.copytree(reference, out)
-    lines = (out / "manifest.jsonl").read_text().splitlines()
-    rows = [json.loads(line) for line in lines]
-    both = next(r["sample_id"] for r in rows if sum(x["sample_id"] == r["sample_id"] for x in rows) == 2)
-    drop = next(k for k, r in enumerate(rows) if r["sample_id"] == both and r["view_index"] == 1)
-    (out / "manifest.jsonl").write_text("".join(line + "\n" for k, line in enumerate(lines) if k != drop))
+    _forget_second_view_of_an_image(out)
     result = render(out, config(3, 2, **options))
     assert result.stats.pairs_written == 1
     same_dataset(reference, out)
@@ -209,11 +215,7 @@ def test_batched_matcher_the_same_bytes_when_a_resumed_run_redoes_one_view_of_an
     _use_batch_matcher(monkeypatch)
     out = tmp_path / "out"
     shutil.copytree(matcher_reference, out)
-    lines = (out / "manifest.jsonl").read_text().splitlines()
-    rows = [json.loads(line) for line in lines]
-    both = next(r["sample_id"] for r in rows if sum(x["sample_id"] == r["sample_id"] for x in rows) == 2)
-    drop = next(k for k, r in enumerate(rows) if r["sample_id"] == both and r["view_index"] == 1)
-    (out / "manifest.jsonl").write_text("".join(line + "\n" for k, line in enumerate(lines) if k != drop))
+    _forget_second_view_of_an_image(out)
     result = render(out, config(3, 2, **MATCHER_OPTIONS))
     assert result.stats.pairs_written == 1
     same_dataset(matcher_reference, out)
